@@ -1,0 +1,186 @@
+"""Export a checkpoint to ``backbone.onnx`` + ``denoiser.onnx`` + ``manifest.json``.
+
+    python export/export_onnx.py --checkpoint models/checkpoints/diffreg-pc2pc-0.1.0.pt \
+        --out artifacts/diffreg-pc2pc-0.1.0
+    python export/export_onnx.py --tiny-random --out tests/golden/tiny   # golden test artifacts
+
+Steps, all in a staging folder that replaces ``--out`` only when every one passed: export with named I/O and
+dynamic ``num_src`` / ``num_ref`` axes, write ``diffreg.*`` metadata, ``onnx.checker``, torch-vs-ORT parity
+at several (N, M) with N != M, then the manifest (config, schedule arrays, graph hashes, I/O contract).
+"""
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import hashlib
+import json
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:                                              # `python export/export_onnx.py`
+    sys.path.insert(0, str(ROOT))
+
+import onnx  # noqa: E402
+import onnxruntime as ort  # noqa: E402
+import torch  # noqa: E402
+
+from export.graphs import (BACKBONE_INPUTS, BACKBONE_OUTPUTS, DENOISER_INPUTS, DENOISER_OUTPUTS,  # noqa: E402
+                           BackboneGraph, DenoiserGraph, example_inputs)
+from models.config import DiffRegConfig, tiny_config  # noqa: E402
+from models.model import DiffReg  # noqa: E402
+from models.schedule import alpha_bar_schedule, inference_timesteps  # noqa: E402
+
+FORMAT_VERSION = 1
+OPSET = 17
+PARITY_SIZES = ((37, 53), (128, 96), (300, 257))
+PARITY_RTOL, PARITY_ATOL = 1e-4, 1e-5
+
+DYNAMIC = {
+    "backbone": {"src_patch_feats": {0: "num_src"}, "src_point_feats": {0: "num_src"}, "src_points_c": {0: "num_src"},
+                 "ref_patch_feats": {0: "num_ref"}, "ref_point_feats": {0: "num_ref"}, "ref_points_c": {0: "num_ref"},
+                 "src_feats": {0: "num_src"}, "ref_feats": {0: "num_ref"}},
+    "denoiser": {"x_t": {0: "num_src", 1: "num_ref"}, "src_feats": {0: "num_src"}, "ref_feats": {0: "num_ref"},
+                 "src_points_c": {0: "num_src"}, "ref_points_c": {0: "num_ref"},
+                 "x0_pred": {0: "num_src", 1: "num_ref"}},
+}
+
+
+def sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def git_commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True,
+                              check=True).stdout.strip()
+    except Exception:
+        return "unknown"
+
+
+def _export(module: torch.nn.Module, args: tuple[torch.Tensor, ...], path: Path, inputs: tuple[str, ...],
+            outputs: tuple[str, ...], dynamic: dict[str, dict[int, str]]) -> None:
+    # Legacy (TorchScript) exporter: with dynamic_axes it keeps num_src / num_ref symbolic; shape-derived
+    # values inside the model are computed with tensor ops (see models/sinkhorn.py) so nothing is baked in.
+    torch.onnx.export(module, args, str(path), input_names=list(inputs), output_names=list(outputs),
+                      dynamic_axes=dynamic, opset_version=OPSET, dynamo=False, do_constant_folding=True)
+
+
+def _add_metadata(path: Path, cfg: DiffRegConfig, graph: str) -> None:
+    m = onnx.load(str(path))
+    meta = {"diffreg.config": json.dumps(cfg.to_dict(), sort_keys=True), "diffreg.model_name": cfg.model_name,
+            "diffreg.version": cfg.version, "diffreg.graph": graph}
+    del m.metadata_props[:]
+    for k, v in meta.items():
+        p = m.metadata_props.add()
+        p.key, p.value = k, v
+    onnx.checker.check_model(m, full_check=True)
+    onnx.save(m, str(path))
+
+
+def _io_spec(path: Path) -> dict[str, list[dict[str, Any]]]:
+    m = onnx.load(str(path))
+
+    def one(v: Any) -> dict[str, Any]:
+        tt = v.type.tensor_type
+        dims = [d.dim_param if d.dim_param else int(d.dim_value) for d in tt.shape.dim]
+        return {"name": v.name, "dtype": onnx.helper.tensor_dtype_to_np_dtype(tt.elem_type).name, "shape": dims}
+
+    return {"inputs": [one(v) for v in m.graph.input], "outputs": [one(v) for v in m.graph.output]}
+
+
+def parity(module: torch.nn.Module, path: Path, make_args: Any, names: tuple[str, ...]) -> float:
+    """Max abs torch-vs-ORT difference over PARITY_SIZES; raises if outside tolerance."""
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    worst = 0.0
+    for n, m in PARITY_SIZES:
+        args = make_args(n, m)
+        with torch.no_grad():
+            ref = module(*args)
+        got = sess.run(None, {k: a.numpy() for k, a in zip(names, args)})
+        for r, g in zip(ref, got):
+            diff = float(np.abs(r.numpy() - g).max())
+            worst = max(worst, diff)
+            if not np.allclose(g, r.numpy(), rtol=PARITY_RTOL, atol=PARITY_ATOL * max(1.0, float(r.abs().max()))):
+                raise RuntimeError(f"{path.name}: torch vs ORT mismatch at (N, M) = ({n}, {m}): max abs diff {diff:.3g}")
+    return worst
+
+
+def export(model: DiffReg, cfg: DiffRegConfig, out: Path, source: str) -> dict[str, Any]:
+    """Export both graphs and the manifest into ``out`` (atomically replaced): -> manifest dict."""
+    model.eval()
+    k = cfg.preprocess.patch_k
+    out = out.resolve()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    stage = Path(tempfile.mkdtemp(prefix=".staging-", dir=out.parent))
+    try:
+        graphs = {"backbone": (BackboneGraph(model), BACKBONE_INPUTS, BACKBONE_OUTPUTS, 0),
+                  "denoiser": (DenoiserGraph(model), DENOISER_INPUTS, DENOISER_OUTPUTS, 1)}
+        entries: dict[str, Any] = {}
+        for name, (mod, ins, outs, which) in graphs.items():
+            path = stage / f"{name}.onnx"
+            _export(mod, example_inputs(model, 61, 47, k)[which], path, ins, outs, DYNAMIC[name])
+            _add_metadata(path, cfg, name)
+            io = _io_spec(path)
+            if [i["name"] for i in io["inputs"]] != list(ins):
+                raise RuntimeError(f"{name}: exported inputs {[i['name'] for i in io['inputs']]} != {list(ins)}")
+            diff = parity(mod, path, lambda n, m, w=which: example_inputs(model, n, m, k, seed=n)[w], ins)
+            print(f"{name}.onnx: parity max abs diff {diff:.2e} over (N, M) in {PARITY_SIZES}")
+            entries[name] = {"file": path.name, "sha256": sha256(path), "opset": OPSET, **io,
+                             "parity_max_abs_diff": diff}
+        d = cfg.diffusion
+        manifest = {
+            "format_version": FORMAT_VERSION,
+            "model_name": cfg.model_name,
+            "version": cfg.version,
+            "variant": cfg.variant,
+            "git_commit": git_commit(),
+            "exported_at": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+            "source_checkpoint": source,
+            "config": cfg.to_dict(),
+            "schedule": {
+                "num_train_timesteps": d.num_train_timesteps,
+                "timestep_spacing": "linspace_int_descending",
+                "alpha_bar": alpha_bar_schedule(d.num_train_timesteps, d.beta_schedule, d.cosine_s).tolist(),
+                "timesteps": inference_timesteps(d.num_inference_steps, d.num_train_timesteps).tolist(),
+            },
+            "graphs": entries,
+        }
+        (stage / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n")
+        if out.exists():
+            shutil.rmtree(out)
+        stage.replace(out)
+        return manifest
+    finally:
+        if stage.exists():
+            shutil.rmtree(stage)
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--checkpoint", type=Path, help="torch checkpoint written by models.train")
+    ap.add_argument("--tiny-random", action="store_true", help="random-init tiny config, seed 0 (golden tests)")
+    ap.add_argument("--out", type=Path, required=True)
+    args = ap.parse_args(argv)
+    if args.tiny_random:
+        torch.manual_seed(0)
+        cfg = tiny_config()
+        model, source = DiffReg(cfg), "random-init(seed=0)"
+    elif args.checkpoint:
+        from models.train import load_model
+        model, cfg = load_model(args.checkpoint)
+        source = args.checkpoint.name
+    else:
+        ap.error("give --checkpoint or --tiny-random")
+    m = export(model, cfg, args.out, source)
+    print(f"wrote {args.out}: {', '.join(g['file'] for g in m['graphs'].values())}, manifest.json")
+
+
+if __name__ == "__main__":
+    main()

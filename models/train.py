@@ -1,0 +1,232 @@
+"""Train the rigid (pc2pc) Diff-Reg model on procedural indoor scans, on CPU.
+
+    python -m models.train                       # the committed model: generate data, train, checkpoint
+    python -m models.train --resume              # continue from runs/<name>/last.pt
+    torchrun --nproc_per_node 2 -m models.train  # DDP (gloo), one process per core
+
+One step = one pair: backbone once, E_0 from mutual-NN superpoints, t ~ U{0..T-1}, E_t = q(E_t | E_0)
+with the rigid noise, g_theta predicts E_0 (x0 prediction), loss = focal(x0_pred, E_0) + focal(single-pass
+plan, E_0) (paper: L_simple + L_M). Validation runs the full DDIM sampler (torch) and the service's NumPy
+RANSAC on held-out pairs and reports registration recall.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import nn
+from tqdm import tqdm
+
+from models.config import DiffRegConfig
+from models.data.dataset import PairSampler, TrainPair, build_cache
+from models.data.synthetic import TRAIN_SEEDS
+from models.diffusion import ddim_sample, q_sample, rigid_noise
+from models.losses import focal_loss
+from models.model import DiffReg
+from models.schedule import alpha_bar_schedule, inference_timesteps
+from service.pipeline.pose import extract_correspondences, ransac_rigid, rotation_error_deg
+
+ROOT = Path(__file__).resolve().parents[1]
+VAL_SEEDS = range(TRAIN_SEEDS.stop - 1000, TRAIN_SEEDS.stop - 1000 + 12)   # disjoint from training scenes
+
+
+def pair_tensors(p: TrainPair) -> dict[str, torch.Tensor]:
+    """NumPy pair -> the backbone/denoiser input tensors and E_0 (N, M)."""
+    n, m = len(p.src.points_c), len(p.ref.points_c)
+    gt = torch.zeros(n, m)
+    if len(p.matches):
+        gt[torch.from_numpy(p.matches[:, 0]), torch.from_numpy(p.matches[:, 1])] = 1.0
+    return {
+        "src_patch": torch.from_numpy(p.src.patch_feats), "src_point": torch.from_numpy(p.src.point_feats),
+        "src_xyz": torch.from_numpy(p.src.points_c), "ref_patch": torch.from_numpy(p.ref.patch_feats),
+        "ref_point": torch.from_numpy(p.ref.point_feats), "ref_xyz": torch.from_numpy(p.ref.points_c),
+        "gt": gt,
+    }
+
+
+class TrainStep(nn.Module):
+    """The whole training forward as one module, so DDP sees a single forward per step."""
+
+    def __init__(self, model: DiffReg, alpha_bar: np.ndarray, noise_scale: float) -> None:
+        super().__init__()
+        self.model, self.alpha_bar, self.noise_scale = model, alpha_bar, noise_scale
+
+    def forward(self, b: dict[str, torch.Tensor], t: int, g: torch.Generator) -> tuple[torch.Tensor, dict[str, float]]:
+        m = self.model
+        fs, fr = m.backbone(b["src_patch"], b["src_point"], b["src_xyz"], b["ref_patch"], b["ref_point"], b["ref_xyz"])
+        gt = b["gt"]
+        x_t = q_sample(gt, t, self.alpha_bar, rigid_noise(tuple(gt.shape), g, self.noise_scale))
+        x0, _ = m.denoiser(x_t, torch.tensor([float(t)]), fs, fr, b["src_xyz"], b["ref_xyz"])
+        l_diff = focal_loss(x0, gt)
+        l_single = focal_loss(m.single_pass(fs, fr), gt)
+        return l_diff + l_single, {"l_diff": float(l_diff), "l_single": float(l_single)}
+
+
+@torch.no_grad()
+def register_pair(model: DiffReg, p: TrainPair, cfg: DiffRegConfig, num_steps: int, seed: int = 0) -> np.ndarray:
+    """Torch reference inference (validation and parity): pair -> transform_src_to_ref (4, 4)."""
+    b = pair_tensors(p)
+    fs, fr = model.backbone(b["src_patch"], b["src_point"], b["src_xyz"], b["ref_patch"], b["ref_point"], b["ref_xyz"])
+    ab = alpha_bar_schedule(cfg.diffusion.num_train_timesteps, cfg.diffusion.beta_schedule, cfg.diffusion.cosine_s)
+
+    def step(x: torch.Tensor, t: int) -> torch.Tensor:
+        return model.denoiser(x, torch.tensor([float(t)]), fs, fr, b["src_xyz"], b["ref_xyz"])[0]
+
+    _, x0 = ddim_sample(step, tuple(b["gt"].shape), ab, inference_timesteps(num_steps, cfg.diffusion.num_train_timesteps),
+                        cfg.matching.noise_scale, seed)
+    corr = extract_correspondences(x0.numpy(), cfg.pose.min_confidence)
+    if len(corr) < 3:
+        return np.eye(4)
+    s = p.src.points_c[corr[:, 0].astype(int)].astype(np.float64)
+    r = p.ref.points_c[corr[:, 1].astype(int)].astype(np.float64)
+    res = ransac_rigid(s, r, corr[:, 2], cfg.pose.inlier_threshold, cfg.pose.ransac_iterations, np.random.default_rng(seed))
+    return res.transform_src_to_ref
+
+
+def evaluate(model: DiffReg, pairs: list[TrainPair], cfg: DiffRegConfig, num_steps: int) -> dict[str, float]:
+    """Registration recall (RRE < 15 deg, RTE < 0.3 m) and median errors on fixed pairs."""
+    model.eval()
+    rre, rte = [], []
+    for p in pairs:
+        est = register_pair(model, p, cfg, num_steps)
+        rre.append(rotation_error_deg(est[:3, :3], p.transform_src_to_ref[:3, :3]))
+        rte.append(float(np.linalg.norm(est[:3, 3] - p.transform_src_to_ref[:3, 3])))
+    model.train()
+    ok = [(a < 15 and b < 0.3) for a, b in zip(rre, rte)]
+    return {"recall": float(np.mean(ok)), "median_rre": float(np.median(rre)), "median_rte": float(np.median(rte))}
+
+
+def save_checkpoint(path: Path, model: DiffReg, opt: torch.optim.Optimizer, step: int, cfg: DiffRegConfig,
+                    extra: dict[str, Any]) -> None:
+    """Atomic write: model weights, optimiser, step and the config dict."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step,
+                "config": cfg.to_dict(), **extra}, tmp)
+    os.replace(tmp, path)
+
+
+def load_model(checkpoint: Path) -> tuple[DiffReg, DiffRegConfig]:
+    """Checkpoint -> (model in eval mode, config)."""
+    ck = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    cfg = DiffRegConfig.from_dict(ck["config"])
+    model = DiffReg(cfg)
+    model.load_state_dict(ck["model"])
+    model.eval()
+    return model, cfg
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--name", default="pc2pc")
+    ap.add_argument("--steps", type=int, default=9000)
+    ap.add_argument("--scenes", type=int, default=240, help="training scenes (8 fragments each)")
+    ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--val-every", type=int, default=1500)
+    ap.add_argument("--val-steps", type=int, default=10, help="DDIM steps in validation")
+    ap.add_argument("--ckpt-every", type=int, default=250)
+    ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: cores / world size)")
+    ap.add_argument("--cache", type=Path, default=ROOT / "cache")
+    ap.add_argument("--out", type=Path, default=ROOT / "models" / "checkpoints", help="final checkpoint folder")
+    ap.add_argument("--tiny", action="store_true", help="tiny config (smoke tests)")
+    args = ap.parse_args(argv)
+
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    if world > 1:
+        dist.init_process_group("gloo")
+    torch.set_num_threads(args.threads or max(1, (os.cpu_count() or 2) // world))
+    from models.config import tiny_config
+    cfg = tiny_config() if args.tiny else DiffRegConfig()
+    run_dir = ROOT / "runs" / args.name
+
+    # data: rank 0 builds the cache, the others wait for it
+    train_seeds = range(TRAIN_SEEDS.start, TRAIN_SEEDS.start + args.scenes)
+    if rank == 0:
+        build_cache(train_seeds, cfg.preprocess, args.cache / "train", workers=2, desc="training scenes")
+        build_cache(VAL_SEEDS, cfg.preprocess, args.cache / "val", workers=2, desc="validation scenes")
+    if world > 1:
+        dist.barrier()
+    train = PairSampler([args.cache / "train" / f"scene_{s}.npz" for s in train_seeds], cfg.preprocess.match_radius)
+    val_pairs: list[TrainPair] = []
+    if rank == 0:
+        val = PairSampler([args.cache / "val" / f"scene_{s}.npz" for s in VAL_SEEDS], cfg.preprocess.match_radius)
+        val_pairs = val.fixed_pairs(12, 0.1, 0.3) + val.fixed_pairs(12, 0.3, 1.01)
+
+    torch.manual_seed(0)
+    model = DiffReg(cfg)
+    opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=1e-4)
+    start = 0
+    last = run_dir / "last.pt"
+    if args.resume and last.exists():
+        ck = torch.load(last, map_location="cpu", weights_only=False)
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optimizer"])
+        start = int(ck["step"])
+    ab = alpha_bar_schedule(cfg.diffusion.num_train_timesteps, cfg.diffusion.beta_schedule, cfg.diffusion.cosine_s)
+    step_mod: nn.Module = TrainStep(model, ab, cfg.matching.noise_scale)
+    if world > 1:
+        step_mod = nn.parallel.DistributedDataParallel(step_mod)
+    warmup = 300
+
+    def lr_at(s: int) -> float:
+        if s < warmup:
+            return args.lr * (s + 1) / warmup
+        return args.lr * 0.5 * (1 + math.cos(math.pi * (s - warmup) / max(1, args.steps - warmup))) + 1e-5
+
+    rng = np.random.default_rng(1000 * rank + start)
+    g = torch.Generator().manual_seed(1000 * rank + start)
+    log = (run_dir / "log.jsonl").open("a") if rank == 0 else None
+    bar = tqdm(range(start, args.steps), initial=start, total=args.steps, desc="train", disable=rank != 0,
+               unit="step", dynamic_ncols=True)
+    ema: dict[str, float] = {}
+    t0 = time.time()
+    for step in bar:
+        for gp in opt.param_groups:
+            gp["lr"] = lr_at(step)
+        pair = train.sample(rng)
+        while len(pair.matches) < 3:
+            pair = train.sample(rng)
+        t = int(rng.integers(cfg.diffusion.num_train_timesteps))
+        loss, parts = step_mod(pair_tensors(pair), t, g)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        for k, v in parts.items():
+            ema[k] = v if k not in ema else 0.98 * ema[k] + 0.02 * v
+        if rank != 0:
+            continue
+        bar.set_postfix({k: f"{v:.4f}" for k, v in ema.items()})
+        if (step + 1) % 50 == 0 and log:
+            log.write(json.dumps({"step": step + 1, "lr": lr_at(step), "elapsed_s": time.time() - t0, **ema}) + "\n")
+            log.flush()
+        if (step + 1) % args.ckpt_every == 0 or step + 1 == args.steps:
+            save_checkpoint(last, model, opt, step + 1, cfg, {})
+        if (step + 1) % args.val_every == 0 or step + 1 == args.steps:
+            metrics = evaluate(model, val_pairs, cfg, args.val_steps)
+            bar.write(f"step {step + 1}: validation {metrics}")
+            if log:
+                log.write(json.dumps({"step": step + 1, "val": metrics}) + "\n")
+                log.flush()
+    if rank == 0:
+        final = args.out / f"{cfg.model_name}-{cfg.version}.pt"
+        args.out.mkdir(parents=True, exist_ok=True)
+        ck = torch.load(last, map_location="cpu", weights_only=False)
+        torch.save({"model": ck["model"], "step": ck["step"], "config": ck["config"]}, final)  # no optimiser
+        print(f"wrote {final}")
+    if world > 1:
+        dist.destroy_process_group()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""diffreg inference service (NumPy + onnxruntime; never imports torch)."""

@@ -1,0 +1,109 @@
+"""App factory and lifespan: wiring only. ``create_app(settings)`` so tests can swap settings."""
+from __future__ import annotations
+
+import json
+import logging
+import re
+import threading
+import time
+import uuid
+from contextlib import asynccontextmanager
+from typing import Any, AsyncIterator
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from service.errors import DiffRegError
+from service.pipeline import RegistrationPipeline
+from service.routes import router
+from service.settings import Settings, get_settings
+
+log = logging.getLogger("diffreg")
+_RID = re.compile(r"^[A-Za-z0-9._-]{1,64}$")
+PROBLEM = "application/problem+json"
+
+
+class JsonFormatter(logging.Formatter):
+    """One JSON object per line, with the request id when there is one."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        out: dict[str, Any] = {"ts": round(record.created, 3), "level": record.levelname.lower(),
+                               "logger": record.name, "msg": record.getMessage()}
+        for key in ("request_id", "status", "path", "method", "duration_ms", "timings_ms", "num_superpoints"):
+            if hasattr(record, key):
+                out[key] = getattr(record, key)
+        if record.exc_info:
+            out["exc"] = self.formatException(record.exc_info)
+        return json.dumps(out)
+
+
+def configure_logging(level: str) -> None:
+    h = logging.StreamHandler()
+    h.setFormatter(JsonFormatter())
+    log.handlers[:] = [h]
+    log.setLevel(level.upper())
+    log.propagate = False
+
+
+def problem(request: Request, status: int, type_: str, title: str, detail: str,
+            headers: dict[str, str] | None = None) -> JSONResponse:
+    rid = getattr(request.state, "request_id", "") or uuid.uuid4().hex
+    body = {"type": f"https://diffreg.dev/problems/{type_}", "title": title, "status": status, "detail": detail,
+            "request_id": rid, "instance": str(request.url.path)}
+    return JSONResponse(body, status_code=status, media_type=PROBLEM, headers={"X-Request-ID": rid, **(headers or {})})
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or get_settings()
+    configure_logging(settings.log_level)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        app.state.pipeline = RegistrationPipeline.load(settings.model_dir, settings.ort_threads)  # raises on mismatch
+        log.info(f"model {app.state.pipeline.manifest.model_name} {app.state.pipeline.manifest.version} "
+                 f"loaded from {settings.model_dir}")
+        yield
+        app.state.pipeline = None
+
+    app = FastAPI(title="diffreg", version="0.1.0", lifespan=lifespan,
+                  description="Point cloud registration by diffusion in doubly stochastic matrix space (Diff-Reg), "
+                              "served with onnxruntime on CPU.")
+    app.state.settings = settings
+    app.state.pipeline = None
+    app.state.slots = threading.BoundedSemaphore(settings.max_concurrency)
+    app.include_router(router)
+
+    @app.middleware("http")
+    async def request_id(request: Request, call_next: Any) -> Any:
+        given = request.headers.get("x-request-id", "")
+        request.state.request_id = given if _RID.match(given) else uuid.uuid4().hex
+        t0 = time.perf_counter()
+        response = await call_next(request)
+        response.headers["X-Request-ID"] = request.state.request_id
+        log.info("request", extra={"request_id": request.state.request_id, "method": request.method,
+                                   "path": request.url.path, "status": response.status_code,
+                                   "duration_ms": round((time.perf_counter() - t0) * 1000, 2)})
+        return response
+
+    @app.exception_handler(DiffRegError)
+    async def domain_error(request: Request, exc: DiffRegError) -> JSONResponse:
+        headers = {"Retry-After": "1"} if exc.status in (429, 503) else None
+        return problem(request, exc.status, exc.type_, exc.title, exc.detail, headers)
+
+    @app.exception_handler(RequestValidationError)
+    async def validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
+        detail = "; ".join(f"{'.'.join(str(x) for x in e['loc'])}: {e['msg']}" for e in exc.errors())
+        return problem(request, 422, "invalid-input", "Invalid input", detail)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        return problem(request, exc.status_code, f"http-{exc.status_code}", str(exc.detail), str(exc.detail))
+
+    @app.exception_handler(Exception)
+    async def unexpected(request: Request, exc: Exception) -> JSONResponse:
+        log.exception("unhandled error", extra={"request_id": getattr(request.state, "request_id", "")})
+        return problem(request, 500, "internal", "Internal error", "unexpected server error; see logs with request_id")
+
+    return app

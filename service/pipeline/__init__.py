@@ -1,0 +1,151 @@
+"""RegistrationPipeline: the whole request path, in the order of the data flow.
+
+    points -> re-centre (float64) -> preprocess -> backbone.onnx -> DDIM loop (denoiser.onnx + NumPy)
+           -> correspondences -> RANSAC + Procrustes -> optional ICP -> transform in the original frames
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+from service.errors import BadInput
+from service.pipeline.ddim import DdimSchedule
+from service.pipeline.manifest import ModelManifest
+from service.pipeline.pose import (apply_transform, extract_correspondences, fitness_rmse, icp_point_to_point,
+                                   ransac_rigid)
+from service.pipeline.preprocess import CloudInputs, prepare_cloud
+from service.pipeline.sampler import sample
+
+MIN_SUPERPOINTS = 8
+
+
+@dataclass
+class RegistrationResult:
+    transformation: NDArray[np.float64]         # (4, 4) source -> target, original frames
+    fitness: float
+    inlier_rmse: float
+    correspondences: NDArray[np.float64]        # (K, 3) [source index, target index, confidence] (input indices)
+    inlier_ratio: float
+    num_steps: int
+    seed: int
+    voxel_size: float
+    refined: bool
+    num_superpoints: dict[str, int]
+    step_transformations: list[NDArray[np.float64]]   # pose g_theta read off x_t at each DDIM step
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+class _Timer:
+    def __init__(self) -> None:
+        self.ms: dict[str, float] = {}
+
+    def __call__(self, name: str) -> "_Timer":
+        self._name, self._t0 = name, time.perf_counter()
+        return self
+
+    def __enter__(self) -> None:
+        return None
+
+    def __exit__(self, *exc: object) -> None:
+        self.ms[self._name] = round((time.perf_counter() - self._t0) * 1000.0, 2)
+
+
+def _translation(c: NDArray[np.float64]) -> NDArray[np.float64]:
+    t = np.eye(4)
+    t[:3, 3] = c
+    return t
+
+
+class RegistrationPipeline:
+    """Loaded once per process (the lifespan); ``register`` is thread-safe (ORT sessions are)."""
+
+    def __init__(self, manifest: ModelManifest, threads: int) -> None:
+        self.manifest = manifest
+        self.config = manifest.config
+        self.backbone = manifest.open_graph("backbone", threads)
+        self.denoiser = manifest.open_graph("denoiser", threads)
+
+    @classmethod
+    def load(cls, model_dir: Path | str, threads: int = 2) -> "RegistrationPipeline":
+        """Raises ModelContractError when anything on disk disagrees with the manifest."""
+        return cls(ModelManifest.load(Path(model_dir)), threads)
+
+    def _prepare(self, points: NDArray[np.float64], voxel_size: float | None, field_name: str) -> CloudInputs:
+        pre = dict(self.config["preprocess"])
+        if voxel_size is not None:
+            pre["voxel_size"] = voxel_size
+        ci = prepare_cloud(points, pre)
+        if len(ci.points_c) < MIN_SUPERPOINTS:
+            ext = np.ptp(points, axis=0)
+            raise BadInput(f"{field_name}: only {len(ci.points_c)} superpoints at the {pre['coarse_voxel']} m grid "
+                           f"(cloud extent {ext.round(3).tolist()} m); need {MIN_SUPERPOINTS}. "
+                           "Is the cloud in metres?", field=field_name)
+        return ci
+
+    def register(self, source: NDArray[np.floating], target: NDArray[np.floating], *, num_steps: int | None = None,
+                 seed: int = 0, voxel_size: float | None = None, refine: bool = True,
+                 on_step: Callable[[int, int], None] | None = None) -> RegistrationResult:
+        """(n, 3), (m, 3) metres, any frames -> RegistrationResult (transform maps source into target)."""
+        timer = _Timer()
+        cfg, pose_cfg = self.config, self.config["pose"]
+        src64, ref64 = np.asarray(source, np.float64), np.asarray(target, np.float64)
+        c_src, c_ref = src64.mean(0), ref64.mean(0)                        # re-centre before float32 work
+        with timer("preprocess"):
+            src = self._prepare(src64 - c_src, voxel_size, "source")
+            ref = self._prepare(ref64 - c_ref, voxel_size, "target")
+        with timer("backbone"):
+            bb = self.backbone.run(src_patch_feats=src.patch_feats, src_point_feats=src.point_feats,
+                                   src_points_c=src.points_c, ref_patch_feats=ref.patch_feats,
+                                   ref_point_feats=ref.point_feats, ref_points_c=ref.points_c)
+        schedule = DdimSchedule.from_manifest(self.manifest.data["schedule"], num_steps)
+        feats = {"src_feats": bb["src_feats"], "ref_feats": bb["ref_feats"],
+                 "src_points_c": src.points_c, "ref_points_c": ref.points_c}
+        rng = np.random.default_rng(seed)
+        with timer("denoise"):
+            res = sample(self.denoiser, schedule, feats, (len(src.points_c), len(ref.points_c)), rng,
+                         float(cfg["matching"]["noise_scale"]), on_step)
+        with timer("pose"):
+            corr = extract_correspondences(res.x0_pred, float(pose_cfg["min_confidence"]))
+            s_pts = src.points_c[corr[:, 0].astype(np.int64)].astype(np.float64)
+            r_pts = ref.points_c[corr[:, 1].astype(np.int64)].astype(np.float64)
+            rr = ransac_rigid(s_pts, r_pts, corr[:, 2], float(pose_cfg["inlier_threshold"]),
+                              int(pose_cfg["ransac_iterations"]), np.random.default_rng(seed))
+            transform_c = rr.transform_src_to_ref
+        ref_tree = cKDTree(ref.points_f)
+        if refine:
+            with timer("refine"):
+                transform_c = icp_point_to_point(src.points_f.astype(np.float64), ref_tree,
+                                                 ref.points_f.astype(np.float64), transform_c,
+                                                 float(pose_cfg["icp_max_distance"]), int(pose_cfg["icp_iterations"]))
+        with timer("evaluate"):
+            vs = float(voxel_size or cfg["preprocess"]["voxel_size"])
+            fitness, rmse = fitness_rmse(src.points_f.astype(np.float64), ref_tree, transform_c, 2.0 * vs)
+            # report correspondences as indices of the uploaded points nearest to each superpoint
+            _, src_idx = cKDTree(src64 - c_src).query(src.points_c[corr[:, 0].astype(np.int64)].astype(np.float64))
+            _, ref_idx = cKDTree(ref64 - c_ref).query(ref.points_c[corr[:, 1].astype(np.int64)].astype(np.float64))
+        uncentre = lambda t: _translation(c_ref) @ t @ _translation(-c_src)  # noqa: E731
+        timer.ms["total"] = round(sum(timer.ms.values()), 2)
+        return RegistrationResult(
+            transformation=uncentre(transform_c),
+            fitness=fitness, inlier_rmse=rmse,
+            correspondences=np.stack([np.asarray(src_idx, np.float64), np.asarray(ref_idx, np.float64), corr[:, 2]], 1)
+            if len(corr) else np.zeros((0, 3)),
+            inlier_ratio=float(rr.inlier_mask.mean()) if len(corr) else 0.0,
+            num_steps=schedule.num_steps, seed=seed, voxel_size=vs, refined=refine,
+            num_superpoints={"source": len(src.points_c), "target": len(ref.points_c)},
+            step_transformations=[uncentre(w.astype(np.float64)) for w in res.warps],
+            timings_ms=timer.ms,
+        )
+
+    def info(self) -> dict[str, Any]:
+        d = self.manifest.data
+        return {"model_name": d["model_name"], "version": d["version"], "variant": d.get("variant"),
+                "git_commit": d.get("git_commit"), "exported_at": d.get("exported_at"),
+                "graphs": {k: {"file": v["file"], "sha256": v["sha256"]} for k, v in d["graphs"].items()},
+                "config": d["config"], "default_num_steps": len(d["schedule"]["timesteps"]) - 1}

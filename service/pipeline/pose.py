@@ -1,0 +1,144 @@
+"""Pose from the denoised matching matrix, in NumPy: correspondence extraction, weighted Procrustes (SVD),
+vectorised RANSAC over coarse correspondences (as the paper does for 3DMatch), point-to-point ICP, and
+Open3D-style fitness / inlier RMSE.
+
+Transforms are named ``transform_src_to_ref`` (4, 4): p_ref = R @ p_src + t.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+F64 = NDArray[np.float64]
+
+
+def make_transform(r: F64, t: F64) -> F64:
+    """(3, 3), (3,) -> (4, 4)."""
+    out = np.eye(4)
+    out[:3, :3], out[:3, 3] = r, t
+    return out
+
+
+def apply_transform(transform: F64, points: NDArray[np.floating]) -> F64:
+    """(4, 4), (n, 3) -> (n, 3) float64."""
+    return points.astype(np.float64) @ transform[:3, :3].T + transform[:3, 3]
+
+
+def extract_correspondences(plan: NDArray[np.floating], min_confidence: float) -> NDArray[np.float64]:
+    """Union of row and column maxima of the plan above min_confidence: (N, M) -> (K, 3) [src, ref, conf],
+    sorted by confidence, descending (the official 3DMatch selection, ``mutual=False``)."""
+    n, m = plan.shape
+    j = plan.argmax(axis=1)
+    i = plan.argmax(axis=0)
+    rows = np.concatenate([np.arange(n), i])
+    cols = np.concatenate([j, np.arange(m)])
+    key = np.unique(rows.astype(np.int64) * m + cols)
+    r, c = key // m, key % m
+    conf = plan[r, c].astype(np.float64)
+    keep = conf >= min_confidence
+    r, c, conf = r[keep], c[keep], conf[keep]
+    order = np.argsort(-conf, kind="stable")
+    return np.stack([r[order], c[order], conf[order]], axis=1).astype(np.float64)
+
+
+def weighted_procrustes(src: F64, ref: F64, w: F64 | None = None) -> F64:
+    """Kabsch with weights and the reflection fix: (K, 3), (K, 3), (K,) -> transform (4, 4)."""
+    w = np.ones(len(src)) if w is None else np.asarray(w, dtype=np.float64)
+    w = w / max(w.sum(), 1e-12)
+    mu_s, mu_r = w @ src, w @ ref
+    h = (src - mu_s).T @ ((ref - mu_r) * w[:, None])                       # (3, 3)
+    u, _, vt = np.linalg.svd(h)
+    d = np.sign(np.linalg.det(vt.T @ u.T)) or 1.0
+    r = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+    return make_transform(r, mu_r - r @ mu_s)
+
+
+def _batched_kabsch(src: F64, ref: F64) -> tuple[F64, F64]:
+    """Unweighted Kabsch for a batch of minimal samples: (H, 3, 3) src, ref -> R (H, 3, 3), t (H, 3)."""
+    mu_s, mu_r = src.mean(1, keepdims=True), ref.mean(1, keepdims=True)
+    h = np.einsum("hki,hkj->hij", src - mu_s, ref - mu_r)
+    u, _, vt = np.linalg.svd(h)
+    v = np.transpose(vt, (0, 2, 1))
+    d = np.sign(np.linalg.det(v @ np.transpose(u, (0, 2, 1))))
+    d[d == 0] = 1.0
+    dm = np.tile(np.eye(3), (len(h), 1, 1))
+    dm[:, 2, 2] = d
+    r = v @ dm @ np.transpose(u, (0, 2, 1))
+    t = mu_r[:, 0] - np.einsum("hij,hj->hi", r, mu_s[:, 0])
+    return r, t
+
+
+@dataclass(frozen=True)
+class RansacResult:
+    transform_src_to_ref: F64
+    inlier_mask: NDArray[np.bool_]
+    num_hypotheses: int
+
+
+def ransac_rigid(src: F64, ref: F64, weights: F64, threshold: float, iterations: int,
+                 rng: np.random.Generator, batch: int = 500) -> RansacResult:
+    """RANSAC over correspondences (3-point samples drawn with probability ~ weight), scored by the summed
+    weight of inliers, then inlier-reweighted Procrustes: (K, 3), (K, 3), (K,) -> RansacResult."""
+    k = len(src)
+    if k < 3:
+        return RansacResult(np.eye(4), np.zeros(k, dtype=bool), 0)
+    p = weights / weights.sum()
+    best_score, best_t = -1.0, np.eye(4)
+    thr2 = threshold ** 2
+    done = 0
+    while done < iterations:
+        h = min(batch, iterations - done)
+        idx = rng.choice(k, size=(h, 3), p=p)
+        r, t = _batched_kabsch(src[idx], ref[idx])
+        res = np.einsum("hij,kj->hki", r, src) + t[:, None, :] - ref[None]   # (h, K, 3)
+        inl = (res ** 2).sum(-1) < thr2                                       # (h, K)
+        score = inl.astype(np.float64) @ weights
+        b = int(np.argmax(score))
+        if score[b] > best_score:
+            best_score, best_t = float(score[b]), make_transform(r[b], t[b])
+        done += h
+    transform = best_t
+    for _ in range(3):                                                     # refine on the inliers
+        res = ((apply_transform(transform, src) - ref) ** 2).sum(1)
+        mask = res < thr2
+        if mask.sum() < 3:
+            break
+        transform = weighted_procrustes(src[mask], ref[mask], weights[mask])
+    mask = ((apply_transform(transform, src) - ref) ** 2).sum(1) < thr2
+    return RansacResult(transform, mask, iterations)
+
+
+def icp_point_to_point(src: F64, ref_tree: cKDTree, ref: F64, init: F64, max_distance: float,
+                       iterations: int) -> F64:
+    """Point-to-point ICP from init: src (n, 3), ref (m, 3) with its tree -> refined transform (4, 4)."""
+    transform = init.copy()
+    for _ in range(iterations):
+        moved = apply_transform(transform, src)
+        d, j = ref_tree.query(moved, k=1, distance_upper_bound=max_distance)
+        ok = np.isfinite(d)
+        if ok.sum() < 10:
+            break
+        step = weighted_procrustes(moved[ok], ref[j[ok]])
+        transform = step @ transform
+        if np.linalg.norm(step[:3, 3]) < 1e-5 and np.abs(step[:3, :3] - np.eye(3)).max() < 1e-6:
+            break
+    return transform
+
+
+def fitness_rmse(src: F64, ref_tree: cKDTree, transform: F64, max_distance: float) -> tuple[float, float]:
+    """Open3D ``evaluate_registration`` semantics: share of source points with a target point within
+    max_distance, and the RMSE over those: -> (fitness, inlier_rmse)."""
+    d, _ = ref_tree.query(apply_transform(transform, src), k=1, distance_upper_bound=max_distance)
+    ok = np.isfinite(d)
+    if not ok.any():
+        return 0.0, 0.0
+    return float(ok.mean()), float(np.sqrt((d[ok] ** 2).mean()))
+
+
+def rotation_error_deg(r_est: F64, r_gt: F64) -> float:
+    """Geodesic angle between rotations, degrees."""
+    c = (np.trace(r_est.T @ r_gt) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))

@@ -1,0 +1,146 @@
+"""NumPy point preprocessing: voxel grids, FPS, kNN, PCA normals and the rotation-invariant patch features
+that feed ``backbone.onnx``.
+
+This module is the only copy of these operations: the torch training code imports it too (the service never
+imports torch or ``models/``, but ``models/`` may import NumPy code from here), so train-time and serve-time
+inputs are identical by construction.
+
+Why rotation-invariant inputs: a registration service gets the source in an arbitrary frame. A small CPU
+model cannot learn SO(3) invariance from augmentation in a 90-minute budget, so the local encoder sees only
+quantities that do not change under rotation (distances, |cos| of angles between PCA normals and offsets,
+eigenvalue ratios), in the spirit of PPFNet / RIGA. PCA normals have an arbitrary sign, so every feature is
+also invariant to flipping either normal.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+F32 = NDArray[np.float32]
+F64 = NDArray[np.float64]
+I64 = NDArray[np.int64]
+
+PATCH_FEAT_DIM = 7
+POINT_FEAT_DIM = 4
+
+
+def voxel_downsample(points: NDArray[np.floating], voxel: float) -> NDArray[np.floating]:
+    """Mean of the points in each occupied voxel: (n, 3) -> (m, 3), same dtype, m <= n, order by voxel key."""
+    if len(points) == 0:
+        return points
+    keys = np.floor(points / voxel).astype(np.int64)                       # (n, 3)
+    keys -= keys.min(axis=0)
+    dims = keys.max(axis=0) + 1
+    flat = (keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2]      # (n,), unique per voxel
+    _, inv, counts = np.unique(flat, return_inverse=True, return_counts=True)
+    out = np.zeros((len(counts), 3), dtype=np.float64)
+    for a in range(3):
+        out[:, a] = np.bincount(inv, weights=points[:, a], minlength=len(counts))
+    out /= counts[:, None]
+    return out.astype(points.dtype)
+
+
+def farthest_point_sample(points: F32, k: int) -> I64:
+    """Indices of k points by farthest point sampling, starting at the point nearest the centroid: (n, 3) -> (k,)."""
+    n = len(points)
+    if k >= n:
+        return np.arange(n, dtype=np.int64)
+    p = points.astype(np.float64)
+    idx = np.empty(k, dtype=np.int64)
+    idx[0] = int(np.argmin(((p - p.mean(0)) ** 2).sum(1)))
+    d2 = ((p - p[idx[0]]) ** 2).sum(1)                                    # (n,) squared distance to the set
+    for i in range(1, k):
+        idx[i] = int(np.argmax(d2))
+        d2 = np.minimum(d2, ((p - p[idx[i]]) ** 2).sum(1))
+    return idx
+
+
+def knn_indices(query: NDArray[np.floating], support: NDArray[np.floating], k: int) -> I64:
+    """Indices of the k nearest support points, nearest first: query (m, 3), support (n, 3) -> (m, k) int64."""
+    k_eff = min(k, len(support))
+    _, idx = cKDTree(support).query(query, k=k_eff)
+    idx = np.asarray(idx, dtype=np.int64).reshape(len(query), k_eff)
+    if k_eff < k:                                                          # too few points: repeat the nearest
+        idx = np.concatenate([idx, np.repeat(idx[:, :1], k - k_eff, axis=1)], axis=1)
+    return idx
+
+
+def pca_frames(neigh: F64) -> tuple[F64, F64]:
+    """Eigen-decomposition of neighbourhood covariances: (m, k, 3) -> normals (m, 3), eigenvalues ascending (m, 3)."""
+    c = neigh - neigh.mean(axis=1, keepdims=True)                          # (m, k, 3)
+    cov = np.einsum("mki,mkj->mij", c, c) / neigh.shape[1]                 # (m, 3, 3)
+    evals, evecs = np.linalg.eigh(cov)                                     # ascending
+    return evecs[:, :, 0], np.clip(evals, 0.0, None)
+
+
+def eigen_features(evals: F64) -> F64:
+    """Linearity, planarity, scattering from ascending eigenvalues: (m, 3) -> (m, 3) in [0, 1]."""
+    l3, l2, l1 = evals[:, 0], evals[:, 1], evals[:, 2]
+    l1s = l1 + 1e-12
+    return np.stack([(l1 - l2) / l1s, (l2 - l3) / l1s, l3 / l1s], axis=1)
+
+
+@dataclass(frozen=True)
+class CloudInputs:
+    """One cloud, ready for the backbone. All float32, in the cloud's (re-centred) frame."""
+
+    points_f: F32        # (n_f, 3) fine-grid points (refinement, fitness)
+    points_c: F32        # (N, 3) superpoints
+    patch_feats: F32     # (N, k, PATCH_FEAT_DIM)
+    point_feats: F32     # (N, POINT_FEAT_DIM)
+
+
+def patch_features(points_c: F64, feat_points: F64, feat_normals: F64, feat_eig: F64,
+                   patch_idx: I64, radius: float) -> tuple[F32, F32]:
+    """Rotation- and normal-sign-invariant features of each superpoint's neighbourhood.
+
+    points_c (N, 3), feat_points/normals/eig (n, 3), patch_idx (N, k) -> patch (N, k, 7), point (N, 4).
+    """
+    neigh = feat_points[patch_idx]                                         # (N, k, 3)
+    n_c, ev_c = pca_frames(neigh)                                          # (N, 3), (N, 3)
+    d = neigh - points_c[:, None, :]                                       # (N, k, 3)
+    dist = np.linalg.norm(d, axis=2)                                       # (N, k)
+    d_hat = d / (dist[..., None] + 1e-9)
+    n_p = feat_normals[patch_idx]                                          # (N, k, 3)
+    c1 = np.einsum("nd,nkd->nk", n_c, d_hat)
+    c2 = np.einsum("nkd,nkd->nk", n_p, d_hat)
+    c3 = np.einsum("nd,nkd->nk", n_c, n_p)
+    height = np.einsum("nd,nkd->nk", n_c, d)
+    planarity_p = feat_eig[patch_idx][..., 1]                              # (N, k)
+    patch = np.stack([dist / radius, np.abs(c1), np.abs(c2), np.abs(c3), c1 * c2 * c3,
+                      np.abs(height) / radius, planarity_p], axis=2)       # (N, k, 7)
+    spread = np.sqrt(ev_c.sum(axis=1)) / radius
+    point = np.concatenate([eigen_features(ev_c), spread[:, None]], axis=1)  # (N, 4)
+    return patch.astype(np.float32), point.astype(np.float32)
+
+
+def prepare_cloud(points: NDArray[np.floating], cfg: Mapping[str, Any]) -> CloudInputs:
+    """Raw (n, 3) points in metres (already re-centred) -> CloudInputs, using ``config["preprocess"]`` values."""
+    p = np.asarray(points, dtype=np.float64)
+    points_f = voxel_downsample(p, float(cfg["voxel_size"]))
+    feat = voxel_downsample(points_f, float(cfg["feature_voxel"]))
+    nk = int(cfg["normal_k"])
+    nidx = knn_indices(feat, feat, nk)                                     # (n, nk)
+    normals, evals = pca_frames(feat[nidx])
+    eig = eigen_features(evals)
+    coarse = voxel_downsample(feat, float(cfg["coarse_voxel"]))
+    keep = farthest_point_sample(coarse.astype(np.float32), int(cfg["max_superpoints"]))
+    points_c = coarse[np.sort(keep)]                                        # (N, 3)
+    pidx = knn_indices(points_c, feat, int(cfg["patch_k"]))                # (N, k)
+    patch, point = patch_features(points_c, feat, normals, eig, pidx, float(cfg["patch_radius"]))
+    return CloudInputs(points_f.astype(np.float32), points_c.astype(np.float32), patch, point)
+
+
+def mutual_nn_matches(src_c: F64, ref_c: F64, radius: float) -> I64:
+    """Mutual nearest neighbours closer than radius: (N, 3), (M, 3) -> (P, 2) int64 [src_idx, ref_idx]."""
+    if len(src_c) == 0 or len(ref_c) == 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    d_sr, j = cKDTree(ref_c).query(src_c, k=1)
+    _, i_back = cKDTree(src_c).query(ref_c, k=1)
+    i = np.arange(len(src_c))
+    ok = (i_back[j] == i) & (d_sr < radius)
+    return np.stack([i[ok], j[ok]], axis=1).astype(np.int64)

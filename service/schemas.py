@@ -1,0 +1,60 @@
+"""Request and response models (the OpenAPI document is generated from these)."""
+from __future__ import annotations
+
+from pydantic import BaseModel, ConfigDict, Field
+
+EXAMPLE_T = [[1.0, 0.0, 0.0, 0.1], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
+
+
+class RegisterOptions(BaseModel):
+    """Options shared by multipart form fields and the JSON body."""
+
+    model_config = ConfigDict(extra="forbid")
+    num_steps: int | None = Field(None, ge=1, le=100, description="DDIM steps S (default: the model's, see /models)")
+    seed: int = Field(0, ge=0, le=2**32 - 1, description="seed of the initial noise and RANSAC (same seed, same answer)")
+    voxel_size: float | None = Field(None, ge=0.005, le=0.5,
+                                     description="m; fine grid for ICP and fitness (the network's grids are fixed)")
+    refine: bool = Field(True, description="point-to-point ICP on the fine grid after RANSAC")
+    return_steps: bool = Field(False, description="also return the pose read off x_t at every DDIM step")
+
+
+class RegisterJSON(RegisterOptions):
+    source: list[list[float]] = Field(..., description="source points, [[x, y, z], ...] in metres")
+    target: list[list[float]] = Field(..., description="target points, [[x, y, z], ...] in metres")
+
+
+class ModelRef(BaseModel):
+    name: str
+    version: str
+
+
+class RegisterResponse(BaseModel):
+    transformation: list[list[float]] = Field(..., description="4x4, maps source points into the target frame",
+                                              examples=[EXAMPLE_T])
+    fitness: float = Field(..., description="share of source points with a target point within 2 x voxel_size")
+    inlier_rmse: float = Field(..., description="RMSE (m) over those points")
+    inlier_ratio: float = Field(..., description="share of correspondences that are RANSAC inliers")
+    correspondences: list[list[float]] = Field(..., description="[source index, target index, confidence]; "
+                                               "indices into the uploaded clouds (nearest point to each superpoint)")
+    num_correspondences: int
+    num_superpoints: dict[str, int]
+    num_steps: int
+    seed: int
+    voxel_size: float
+    refined: bool
+    step_transformations: list[list[list[float]]] | None = Field(
+        None, description="pose read off x_t at each DDIM step (with return_steps=true)")
+    timings_ms: dict[str, float]
+    model: ModelRef
+    request_id: str
+
+
+class Problem(BaseModel):
+    """RFC 9457 problem details."""
+
+    type: str
+    title: str
+    status: int
+    detail: str
+    request_id: str
+    instance: str | None = None

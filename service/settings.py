@@ -1,0 +1,26 @@
+"""Service settings from the environment (prefix ``DIFFREG_``), e.g. DIFFREG_MODEL_DIR, DIFFREG_ORT_THREADS."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+DEFAULT_MODEL_DIR = Path(__file__).resolve().parents[1] / "artifacts" / "diffreg-pc2pc-0.1.0"
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="DIFFREG_", extra="ignore", protected_namespaces=())
+
+    model_dir: Path = Field(DEFAULT_MODEL_DIR, description="folder holding manifest.json and the ONNX graphs")
+    ort_threads: int = Field(2, ge=1, le=64, description="onnxruntime intra-op threads per process")
+    max_upload_mb: float = Field(200.0, gt=0, description="largest accepted request body")
+    max_points: int = Field(5_000_000, ge=10, description="largest accepted cloud, points")
+    min_points: int = Field(100, ge=3, description="smallest accepted cloud, points")
+    max_concurrency: int = Field(2, ge=1, description="registrations running at once; more wait or get 503")
+    max_num_steps: int = Field(100, ge=1)
+    log_level: str = "info"
+
+
+def get_settings() -> Settings:
+    return Settings()
