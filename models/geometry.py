@@ -49,7 +49,7 @@ def weighted_procrustes(src: torch.Tensor, ref: torch.Tensor, w: torch.Tensor,
     for _ in range(num_squarings):                                         # a -> a^(2^k), normalised
         a = a @ a
         a = a / (a.abs().sum() + 1e-30)
-    col = torch.argmax(torch.diagonal(a))
+    col = torch.argmax((a * torch.eye(4, dtype=a.dtype)).sum(1))               # argmax of the diagonal (no Diagonal op)
     q = a[:, col]
     q = q / (q.norm() + 1e-30)
     r = quaternion_to_matrix(q)

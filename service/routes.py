@@ -101,7 +101,7 @@ async def _parse_request(request: Request, settings: Settings) -> tuple[np.ndarr
         return src, ref, RegisterOptions(**req.model_dump(exclude={"source", "target"}))
     if ctype == "multipart/form-data":
         try:
-            form = await request.form(max_files=2, max_fields=16)
+            form = await request.form(max_files=3, max_fields=16)  # one extra file gets a named error below
         except Exception as e:   # malformed multipart framing
             raise BadInput(f"malformed multipart body: {e}") from None
         files: dict[str, UploadFile] = {}

@@ -22,7 +22,7 @@ from service.pipeline.pose import (apply_transform, extract_correspondences, fit
 from service.pipeline.preprocess import CloudInputs, prepare_cloud
 from service.pipeline.sampler import sample
 
-MIN_SUPERPOINTS = 8
+MIN_SUPERPOINTS = 16
 
 
 @dataclass

@@ -1,0 +1,46 @@
+# One command each: serve, test, train, export, bench. Every target installs what it needs into .venv.
+PY      ?= python3
+VENV    ?= .venv
+BIN     := $(VENV)/bin
+HOST    ?= 127.0.0.1
+PORT    ?= 8000
+MODEL   ?= artifacts/diffreg-pc2pc-0.1.0
+CKPT    ?= models/checkpoints/diffreg-pc2pc-0.1.0.pt
+
+.PHONY: serve test test-all train export bench golden install-service install-dev clean
+
+$(BIN)/python:
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+
+install-service: $(BIN)/python
+	$(BIN)/pip install -q -e '.[service]'
+
+install-dev: $(BIN)/python
+	$(BIN)/pip install -q -e '.[train,test]'
+
+serve: install-service            ## serve the committed model on 127.0.0.1:8000
+	DIFFREG_MODEL_DIR=$(MODEL) $(BIN)/python -m service --host $(HOST) --port $(PORT)
+
+test: install-dev                 ## the CI test command (everything but @slow)
+	$(BIN)/python -m pytest -q -m "not slow"
+
+test-all: install-dev
+	$(BIN)/python -m pytest -q
+
+train: install-dev                ## regenerate data, train the committed model (about 75 min on 2 cores)
+	$(BIN)/python -m models.train
+
+export: install-dev               ## checkpoint -> ONNX graphs + manifest (with parity check)
+	$(BIN)/python export/export_onnx.py --checkpoint $(CKPT) --out $(MODEL)
+
+golden: install-dev               ## regenerate the tiny golden test artifacts (review the diff like code)
+	$(BIN)/python export/export_onnx.py --tiny-random --out tests/golden/tiny
+	$(BIN)/python tests/golden/make_cases.py
+
+bench: install-dev                ## bench/rigid.py -> bench/results/rigid.json + png (needs open3d)
+	$(BIN)/pip install -q -e '.[bench]'
+	$(BIN)/python bench/rigid.py
+
+clean:
+	rm -rf $(VENV) runs cache .pytest_cache

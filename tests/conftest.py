@@ -1,0 +1,61 @@
+"""Shared fixtures: rng, paths to the committed golden tiny model and the real data, an HTTP client."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+GOLDEN = ROOT / "tests" / "golden" / "tiny"
+REAL = (ROOT.parent / "shared" / "data" / "real").resolve()
+TRAINED = ROOT / "artifacts" / "diffreg-pc2pc-0.1.0"
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    return np.random.default_rng(1234)
+
+
+@pytest.fixture(scope="session")
+def golden_dir() -> Path:
+    return GOLDEN
+
+
+@pytest.fixture(scope="session")
+def real_dir() -> Path:
+    if not (REAL / "3dmatch_redkitchen" / "pairs.json").exists():
+        pytest.skip(f"real evaluation data not found at {REAL} (it lives in ../shared/data/real, never in this repo)")
+    return REAL
+
+
+def random_rigid(rng: np.random.Generator, max_t: float = 2.0) -> np.ndarray:
+    """A uniformly random rotation and a translation of up to max_t metres: -> (4, 4)."""
+    q = rng.standard_normal(4)
+    q /= np.linalg.norm(q)
+    w, x, y, z = q
+    r = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                  [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                  [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+    t = rng.uniform(-1, 1, 3)
+    t *= rng.uniform(0, max_t) / max(np.linalg.norm(t), 1e-9)
+    out = np.eye(4)
+    out[:3, :3], out[:3, 3] = r, t
+    return out
+
+
+def make_client(model_dir: Path, **overrides: object) -> "Iterator[object]":
+    from fastapi.testclient import TestClient
+
+    from service.main import create_app
+    from service.settings import Settings
+
+    app = create_app(Settings(model_dir=model_dir, **overrides))
+    with TestClient(app, raise_server_exceptions=False) as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def client() -> Iterator[object]:
+    yield from make_client(GOLDEN, min_points=10)

@@ -1,0 +1,61 @@
+"""Tier 4, golden, no torch: the ORT + NumPy pipeline reproduces the torch reference stored in case_000.npz."""
+from __future__ import annotations
+
+import numpy as np
+
+from service.pipeline import RegistrationPipeline
+from service.pipeline.ddim import DdimSchedule, ddim_step, rigid_noise
+from service.pipeline.preprocess import prepare_cloud
+
+
+def test_golden_trajectory(golden_dir):
+    case = np.load(golden_dir / "case_000.npz")
+    p = RegistrationPipeline.load(golden_dir, threads=1)
+    pre = p.config["preprocess"]
+    src, ref = case["src"], case["ref"]
+    s, r = prepare_cloud(src - src.mean(0), pre), prepare_cloud(ref - ref.mean(0), pre)
+    bb = p.backbone.run(src_patch_feats=s.patch_feats, src_point_feats=s.point_feats, src_points_c=s.points_c,
+                        ref_patch_feats=r.patch_feats, ref_point_feats=r.point_feats, ref_points_c=r.points_c)
+    for k in ("src_feats", "ref_feats"):
+        np.testing.assert_allclose(bb[k], case[k], rtol=1e-4, atol=1e-4,
+                                   err_msg=f"{k}: max abs diff {np.abs(bb[k] - case[k]).max():.3g}")
+    sched = DdimSchedule.from_manifest(p.manifest.data["schedule"])
+    x = rigid_noise(np.random.default_rng(0), (len(s.points_c), len(r.points_c)), p.config["matching"]["noise_scale"])
+    for i, t in enumerate(sched.timesteps[:-1]):
+        out = p.denoiser.run(x_t=x, t=np.array([t], np.float32), src_feats=case["src_feats"], ref_feats=case["ref_feats"],
+                             src_points_c=s.points_c, ref_points_c=r.points_c)
+        d = np.abs(out["x0_pred"] - case["x0_pred"][i]).max()
+        assert d < 1e-4, f"step {i}: x0_pred max abs diff {d:.3g} (expected {case['x0_pred'][i].max():.4f} max)"
+        np.testing.assert_allclose(out["warp_src_to_ref"], case["warps"][i], atol=1e-4)
+        x = ddim_step(sched, i, x.astype(np.float64), out["x0_pred"].astype(np.float64)).astype(np.float32)
+    np.testing.assert_allclose(x, case["x_final"], atol=1e-4)
+
+
+def test_register_is_deterministic_and_rigid(golden_dir):
+    case = np.load(golden_dir / "case_000.npz")
+    p = RegistrationPipeline.load(golden_dir, threads=1)
+    a = p.register(case["src"], case["ref"], seed=3)
+    b = p.register(case["src"], case["ref"], seed=3)
+    np.testing.assert_array_equal(a.transformation, b.transformation)
+    r = a.transformation[:3, :3]
+    np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-9)
+    assert np.isclose(np.linalg.det(r), 1.0) and np.allclose(a.transformation[3], [0, 0, 0, 1])
+    assert a.num_steps == len(p.manifest.data["schedule"]["timesteps"]) - 1
+    assert len(a.step_transformations) == a.num_steps
+    assert set(a.timings_ms) >= {"preprocess", "backbone", "denoise", "pose", "refine", "total"}
+    if len(a.correspondences):
+        assert a.correspondences[:, 0].max() < len(case["src"]) and a.correspondences[:, 1].max() < len(case["ref"])
+
+
+def test_big_coordinates_give_the_same_answer(golden_dir):
+    """Georeferenced-size offsets: clouds are re-centred in float64 before float32 work."""
+    case = np.load(golden_dir / "case_000.npz")
+    p = RegistrationPipeline.load(golden_dir, threads=1)
+    off = np.array([500000.0, 4000000.0, 100.0])
+    a = p.register(case["src"], case["ref"], seed=1)
+    b = p.register(case["src"] + off, case["ref"] + off, seed=1)
+    sh = np.eye(4)
+    sh[:3, 3] = off
+    want = sh @ a.transformation @ np.linalg.inv(sh)
+    np.testing.assert_allclose(b.transformation[:3, :3], want[:3, :3], atol=1e-6)
+    np.testing.assert_allclose(b.transformation[:3, 3], want[:3, 3], atol=1e-3)

@@ -1,0 +1,84 @@
+"""Tier 1: Procrustes round trip, RANSAC with outliers, ICP, correspondence extraction, fitness."""
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from service.pipeline.pose import (apply_transform, extract_correspondences, fitness_rmse, icp_point_to_point,
+                                   ransac_rigid, rotation_error_deg, weighted_procrustes)
+from tests.conftest import random_rigid
+
+
+def test_weighted_procrustes_round_trip(rng):
+    t = random_rigid(rng)
+    src = rng.normal(size=(50, 3))
+    ref = apply_transform(t, src)
+    est = weighted_procrustes(src, ref, rng.uniform(0.1, 1, 50))
+    np.testing.assert_allclose(est, t, atol=1e-9)
+    back = weighted_procrustes(ref, src)
+    np.testing.assert_allclose(back @ est, np.eye(4), atol=1e-9)
+    assert np.isclose(np.linalg.det(est[:3, :3]), 1.0)
+
+
+def test_procrustes_never_returns_a_reflection(rng):
+    src = rng.normal(size=(30, 3))
+    ref = src * np.array([1, 1, -1])                                       # a mirror image
+    r = weighted_procrustes(src, ref)[:3, :3]
+    assert np.isclose(np.linalg.det(r), 1.0)
+    np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-9)
+
+
+def test_ransac_survives_70_percent_outliers(rng):
+    t = random_rigid(rng)
+    src = rng.uniform(-2, 2, (300, 3))
+    ref = apply_transform(t, src) + rng.normal(0, 0.01, (300, 3))
+    bad = rng.random(300) < 0.7
+    ref[bad] = rng.uniform(-3, 3, (bad.sum(), 3))
+    res = ransac_rigid(src, ref, np.ones(300), 0.05, 2000, np.random.default_rng(0))
+    assert rotation_error_deg(res.transform_src_to_ref[:3, :3], t[:3, :3]) < 1.0
+    assert np.linalg.norm(res.transform_src_to_ref[:3, 3] - t[:3, 3]) < 0.03
+    assert res.inlier_mask[~bad].mean() > 0.9 and res.inlier_mask[bad].mean() < 0.05
+
+
+def test_ransac_is_deterministic_given_seed(rng):
+    src = rng.normal(size=(40, 3))
+    ref = rng.normal(size=(40, 3))
+    a = ransac_rigid(src, ref, np.ones(40), 0.3, 300, np.random.default_rng(5)).transform_src_to_ref
+    b = ransac_rigid(src, ref, np.ones(40), 0.3, 300, np.random.default_rng(5)).transform_src_to_ref
+    np.testing.assert_array_equal(a, b)
+
+
+def test_ransac_with_too_few_correspondences():
+    res = ransac_rigid(np.zeros((2, 3)), np.zeros((2, 3)), np.ones(2), 0.1, 10, np.random.default_rng(0))
+    np.testing.assert_array_equal(res.transform_src_to_ref, np.eye(4))
+
+
+def test_icp_refines_a_small_error(rng):
+    ref = np.c_[rng.uniform(0, 2, 4000), rng.uniform(0, 2, 4000), 0.3 * np.sin(3 * rng.uniform(0, 2, 4000))]
+    ref[:, 2] = 0.3 * np.sin(3 * ref[:, 0]) + 0.2 * np.cos(2 * ref[:, 1])
+    small = np.eye(4)
+    a = np.radians(2.0)
+    small[:3, :3] = [[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]]
+    small[:3, 3] = [0.02, -0.015, 0.01]
+    src = apply_transform(np.linalg.inv(small), ref)
+    est = icp_point_to_point(src, cKDTree(ref), ref, np.eye(4), 0.1, 50)
+    assert rotation_error_deg(est[:3, :3], small[:3, :3]) < 0.3
+    assert np.linalg.norm(est[:3, 3] - small[:3, 3]) < 0.01
+
+
+def test_extract_correspondences_union_of_row_and_column_maxima():
+    plan = np.array([[0.9, 0.05, 0.0], [0.1, 0.0, 0.02], [0.0, 0.3, 0.01]])
+    corr = extract_correspondences(plan, 0.0)
+    got = {(int(a), int(b)) for a, b, _ in corr}
+    assert got == {(0, 0), (1, 0), (2, 1), (1, 2)}
+    assert np.all(np.diff(corr[:, 2]) <= 0)
+    assert len(extract_correspondences(plan, 0.25)) == 2
+
+
+def test_fitness_rmse_matches_definition(rng):
+    ref = rng.uniform(0, 1, (500, 3))
+    src = ref + np.array([0.01, 0, 0])
+    f, r = fitness_rmse(src, cKDTree(ref), np.eye(4), 0.05)
+    assert f > 0.95 and abs(r - 0.01) < 0.005
+    f2, _ = fitness_rmse(src + 10.0, cKDTree(ref), np.eye(4), 0.05)
+    assert f2 == 0.0
