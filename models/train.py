@@ -185,6 +185,7 @@ def main(argv: list[str] | None = None) -> None:
 
     rng = np.random.default_rng(1000 * rank + start)
     g = torch.Generator().manual_seed(1000 * rank + start)
+    run_dir.mkdir(parents=True, exist_ok=True)
     log = (run_dir / "log.jsonl").open("a") if rank == 0 else None
     bar = tqdm(range(start, args.steps), initial=start, total=args.steps, desc="train", disable=rank != 0,
                unit="step", dynamic_ncols=True)

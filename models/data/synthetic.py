@@ -25,6 +25,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy.spatial import cKDTree
 
 __all__ = [
@@ -127,8 +128,6 @@ class SensorNoise:
 # Scene representation
 # --------------------------------------------------------------------------------------
 
-_BOX, _CYL, _ELL, _PLANE = 0, 1, 2, 3
-
 
 @dataclass(frozen=True)
 class Scene:
@@ -187,22 +186,22 @@ class _SceneBuilder:
         self.supports: list[tuple[np.ndarray, np.ndarray, float]] = []
 
     # primitives ---------------------------------------------------------------------
-    def box(self, center: np.ndarray, size: np.ndarray, yaw: float = 0.0) -> None:
+    def box(self, center: ArrayLike, size: ArrayLike, yaw: float = 0.0) -> None:
         """Oriented box, `size` = full extents in its local (yawed) frame."""
         self.boxes.append((np.asarray(center, float), _rot_z(yaw), 0.5 * np.asarray(size, float)))
 
     def cyl(self, x: float, y: float, z0: float, z1: float, r: float) -> None:
         self.cyls.append((np.array([x, y, z0], float), float(r), float(z1 - z0)))
 
-    def ellipsoid(self, center: np.ndarray, radii: np.ndarray, yaw: float = 0.0) -> None:
+    def ellipsoid(self, center: ArrayLike, radii: ArrayLike, yaw: float = 0.0) -> None:
         self.ells.append((np.asarray(center, float), _rot_z(yaw), np.asarray(radii, float)))
 
-    def plane(self, normal: np.ndarray, offset: float) -> None:
+    def plane(self, normal: ArrayLike, offset: float) -> None:
         n = np.asarray(normal, float)
         self.planes.append((n / np.linalg.norm(n), float(offset)))
 
     # object-local helpers -------------------------------------------------------------
-    def part(self, origin: np.ndarray, yaw: float, local_center: np.ndarray, size: np.ndarray) -> None:
+    def part(self, origin: np.ndarray, yaw: float, local_center: ArrayLike, size: ArrayLike) -> None:
         """Box given in an object frame (origin on the floor, yawed)."""
         c = origin + _rot_z(yaw) @ np.asarray(local_center, float)
         self.box(c, size, yaw)
@@ -211,11 +210,11 @@ class _SceneBuilder:
         c = origin + _rot_z(yaw) @ np.array([lx, ly, 0.0])
         self.cyl(c[0], c[1], z0, z1, r)
 
-    def part_ell(self, origin: np.ndarray, yaw: float, local_center: np.ndarray, radii: np.ndarray) -> None:
+    def part_ell(self, origin: np.ndarray, yaw: float, local_center: ArrayLike, radii: ArrayLike) -> None:
         c = origin + _rot_z(yaw) @ np.asarray(local_center, float)
         self.ellipsoid(c, radii, yaw)
 
-    def support(self, origin: np.ndarray, yaw: float, local_center: np.ndarray, half_xy: tuple[float, float]) -> None:
+    def support(self, origin: np.ndarray, yaw: float, local_center: ArrayLike, half_xy: ArrayLike) -> None:
         c = origin + _rot_z(yaw) @ np.asarray(local_center, float)
         self.supports.append((c, np.asarray(half_xy, float), yaw))
 
@@ -294,7 +293,7 @@ def _wall_box(b: _SceneBuilder, w: int, a0: float, a1: float, z0: float, z1: flo
     b.box((x, y, 0.5 * (z0 + z1)), size)
 
 
-def _sample_openings(rng: np.random.Generator, length: int | float, lz: float, want_door: bool) -> list[tuple]:
+def _sample_openings(rng: np.random.Generator, length: float, lz: float, want_door: bool) -> list[tuple]:
     """Door / window openings (a0, a1, z0, z1, kind) on one wall, non-overlapping, sorted."""
     n = int(rng.choice([0, 1, 2], p=[0.4, 0.45, 0.15])) + (1 if want_door else 0)
     out: list[tuple] = []
@@ -1087,22 +1086,56 @@ def _position_free(scene: Scene, p: np.ndarray, margin: float = 0.25, wall_margi
 _PITCH_RANGE = (np.deg2rad(-55.0), np.deg2rad(-3.0))
 _MIN_VALID = 0.6  # accepted first frame: >= 60 % valid pixels ...
 _MIN_MEDIAN_DEPTH = 1.2  # ... and median depth >= 1.2 m (not staring at a nearby wall)
+_MIN_NON_FLOOR = 0.4  # ... and >= 40 % of pixels on something other than the bare floor
+_VIEW_ATTEMPTS = 30  # candidate views per fragment (the last 10 are fresh views)
 
 
-def _propose_view(scene: Scene, rng: np.random.Generator, parent: _ViewParams | None) -> _ViewParams:
-    """A fresh view (parent None) or a perturbation of `parent` of random magnitude."""
+def _propose_view(scene: Scene, rng: np.random.Generator, parent: _ViewParams | None,
+                  scale: float) -> _ViewParams:
+    """A fresh view (parent None) or a perturbation of `parent` of magnitude `scale` (~0-1.4).
+
+    The overlap with the parent falls roughly linearly from ~0.95 at scale 0 to ~0.2 at scale 1.
+    """
     lx, ly, _ = scene.room
     if parent is None:
         pos = np.array([rng.uniform(0.3, lx - 0.3), rng.uniform(0.3, ly - 0.3), rng.uniform(1.0, 2.0)])
         return _ViewParams(pos, rng.uniform(-np.pi, np.pi), rng.uniform(*_PITCH_RANGE), rng.normal(0.0, 0.04))
-    s = rng.uniform(0.05, 1.0) ** 1.5  # perturbation scale: small moves are common, large ones rarer
     ang = rng.uniform(-np.pi, np.pi)
-    step = s * rng.uniform(0.3, 1.8)
-    pos = parent.pos + np.array([step * np.cos(ang), step * np.sin(ang), s * rng.normal(0.0, 0.3)])
+    step = scale * rng.uniform(0.3, 1.8)
+    pos = parent.pos + np.array([step * np.cos(ang), step * np.sin(ang), scale * rng.normal(0.0, 0.3)])
     pos[2] = np.clip(pos[2], 1.0, 2.0)
-    yaw = parent.yaw + s * rng.uniform(-1.0, 1.0) * np.deg2rad(110.0)
-    pitch = float(np.clip(parent.pitch + s * rng.normal(0.0, np.deg2rad(15.0)), *_PITCH_RANGE))
+    yaw = parent.yaw + scale * rng.uniform(-1.0, 1.0) * np.deg2rad(110.0)
+    pitch = float(np.clip(parent.pitch + scale * rng.normal(0.0, np.deg2rad(15.0)), *_PITCH_RANGE))
     return _ViewParams(pos, yaw, pitch, rng.normal(0.0, 0.04))
+
+
+def _non_floor_fraction(depth: np.ndarray, T_cam_to_world: np.ndarray, rays: np.ndarray) -> float:
+    """Fraction of pixels (H, W) whose nearest hit is not the bare floor plane z = 0."""
+    dz = rays @ T_cam_to_world[2, :3]  # (H, W) world z component of each ray
+    with np.errstate(divide="ignore"):
+        t_floor = np.where(dz < 0, -T_cam_to_world[2, 3] / dz, np.inf)
+    return float((depth < t_floor - 1e-6).mean())
+
+
+def _frame_overlap(depth_a: np.ndarray, T_a: np.ndarray, depth_b: np.ndarray, T_b: np.ndarray,
+                   cam: CameraModel, rays: np.ndarray) -> float:
+    """Projective estimate of the overlap of clean frame a with frame b (both (H, W) depths).
+
+    Fraction of a's in-range pixels that land inside b's image with a consistent depth.
+    """
+    ok_a = (depth_a >= cam.min_depth) & (depth_a <= cam.max_depth)
+    if not ok_a.any():
+        return 0.0
+    T = np.linalg.inv(T_b) @ T_a
+    q = (rays[ok_a] * depth_a[ok_a][:, None]) @ T[:3, :3].T + T[:3, 3]
+    z = q[:, 2]
+    zs = np.where(z > 1e-3, z, 1.0)
+    iu = np.floor(cam.fx * q[:, 0] / zs + cam.cx).astype(np.int64)
+    iv = np.floor(cam.fy * q[:, 1] / zs + cam.cy).astype(np.int64)
+    inside = (z > cam.min_depth) & (z < cam.max_depth) & (iu >= 0) & (iu < cam.width) & (iv >= 0) & (iv < cam.height)
+    zb = depth_b[iv[inside], iu[inside]]
+    hit = np.abs(zb - z[inside]) < OVERLAP_RADIUS + 0.02 * z[inside]
+    return float(hit.sum() / ok_a.sum())
 
 
 def _sweep(view: _ViewParams, rng: np.random.Generator) -> list[np.ndarray]:
@@ -1139,44 +1172,54 @@ def _render_fragment(scene: Scene, cam: CameraModel, rays: np.ndarray, poses: li
 def make_scene_fragments(seed: int, num_fragments: int = 8) -> list[Fragment]:
     """Render `num_fragments` fused fragments of the room of `seed` (deterministic, seed >= 0).
 
-    Fragment k's view either starts fresh or perturbs an earlier fragment's view by a random
-    amount, so pairwise overlaps spread over ~0-100 %. The first k fragments do not depend on
-    num_fragments. Each Fragment has points (n, 3) float32 in its first camera's frame and
-    T_frag_to_world (4, 4) float64.
+    Fragment 0 (and ~10 % of the others) gets a fresh random view; every other fragment perturbs
+    an earlier fragment's view until a projective overlap estimate with it hits a random target:
+    40 % in [0.07, 0.25] (fused overlaps come out ~0.05 higher), 60 % in [0.3, 1.0]. Pairs of
+    unrelated fragments add low overlaps. The first k fragments do not depend on num_fragments.
+    Each Fragment has points (n, 3) float32 in its first camera's frame and T_frag_to_world
+    (4, 4) float64.
     """
     scene = make_scene(seed)
     cam = CameraModel.kinect(4)
     rays = cam.ray_grid()
     noise = SensorNoise()
     views: list[_ViewParams] = []
+    first: list[tuple[np.ndarray, np.ndarray]] = []  # (clean depth, pose) of each first frame
     out: list[Fragment] = []
     for k in range(num_fragments):
         rng = np.random.default_rng([int(seed), 1, k])
-        fresh = k == 0 or rng.random() < 0.15
-        parent_idx = k - 1 if rng.random() < 0.6 else int(rng.integers(max(k, 1)))
+        fresh = k == 0 or rng.random() < 0.1
+        parent_idx = k - 1 if rng.random() < 0.5 else int(rng.integers(max(k, 1)))
+        target = rng.uniform(0.07, 0.25) if rng.random() < 0.4 else rng.uniform(0.3, 1.0)
         best: tuple[float, _ViewParams, np.ndarray] | None = None
-        for attempt in range(40):
-            parent = None if (fresh or attempt >= 20) else views[parent_idx]
-            view = _propose_view(scene, rng, parent)
+        for attempt in range(_VIEW_ATTEMPTS):
+            parent = None if (fresh or attempt >= _VIEW_ATTEMPTS - 10) else views[parent_idx]
+            scale = float(np.clip(rng.normal((0.95 - target) / 0.75, 0.25), 0.02, 1.4))
+            view = _propose_view(scene, rng, parent, scale)
             if not _position_free(scene, view.pos):
                 continue
-            depth = render_depth(scene, cam, _pose_matrix(view), rays)
+            T = _pose_matrix(view)
+            depth = render_depth(scene, cam, T, rays)
             ok = (depth >= cam.min_depth) & (depth <= cam.max_depth)
             valid = float(ok.mean())
             median = float(np.median(depth[ok])) if valid > 0 else 0.0
-            quality = valid * min(1.0, median / _MIN_MEDIAN_DEPTH)
-            if best is None or quality > best[0]:
-                best = (quality, view, depth)
-            if valid >= _MIN_VALID and median >= _MIN_MEDIAN_DEPTH:
-                best = (quality, view, depth)
+            structure = _non_floor_fraction(depth, T, rays)
+            good = valid >= _MIN_VALID and median >= _MIN_MEDIAN_DEPTH and structure >= _MIN_NON_FLOOR
+            err = 0.0 if parent is None else abs(_frame_overlap(depth, T, *first[parent_idx], cam, rays) - target)
+            cost = err + (0.0 if good else 2.0 - valid * min(1.0, median / _MIN_MEDIAN_DEPTH)
+                          - min(structure, _MIN_NON_FLOOR))
+            if best is None or cost < best[0]:
+                best = (cost, view, depth)
+            if good and err < 0.05:
                 break
         if best is None:  # pathological layout: fall back to the room centre
             lx, ly, _ = scene.room
             view = _ViewParams(np.array([lx / 2, ly / 2, 1.5]), rng.uniform(-np.pi, np.pi), -0.4, 0.0)
             best = (0.0, view, render_depth(scene, cam, _pose_matrix(view), rays))
         _, view, depth = best
-        views.append(view)
         poses = _sweep(view, rng)
+        views.append(view)
+        first.append((depth, poses[0]))
         pts = _render_fragment(scene, cam, rays, poses, noise, rng, first_depth=depth)
         out.append(Fragment(points=pts.astype(np.float32), T_frag_to_world=poses[0]))
     return out
@@ -1193,10 +1236,15 @@ def _transform(points: np.ndarray, T: np.ndarray) -> np.ndarray:
 
 
 def _overlap_with_tree(src: np.ndarray, ref_tree: cKDTree, T_src_to_ref: np.ndarray, radius: float) -> float:
+    """Exact overlap; only src points inside ref's bounding box grown by `radius` are queried."""
     if len(src) == 0:
         return 0.0
-    dist, _ = ref_tree.query(_transform(src, T_src_to_ref), k=1, distance_upper_bound=radius)
-    return float(np.isfinite(dist).mean())
+    p = _transform(src, T_src_to_ref)
+    near = np.all((p >= ref_tree.mins - radius) & (p <= ref_tree.maxes + radius), axis=1)
+    if not near.any():
+        return 0.0
+    dist, _ = ref_tree.query(p[near], k=1, distance_upper_bound=radius)
+    return float(np.isfinite(dist).sum() / len(src))
 
 
 def pair_overlap(src: np.ndarray, ref: np.ndarray, T_src_to_ref: np.ndarray,

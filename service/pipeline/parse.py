@@ -237,7 +237,7 @@ def _parse_cloud(data: object, filename: str | None, ctx: _Ctx) -> np.ndarray:
 
 
 def _strip_gz(filename: str | None) -> str | None:
-    if filename and filename.lower().endswith(".gz"):
+    if isinstance(filename, str) and filename.lower().endswith(".gz"):
         return filename[:-3]
     return filename
 
@@ -823,6 +823,7 @@ def _ply_ascii(
 # PCD
 # ------------------------------------------------------------------------------------------------------------
 
+_PCD_MAX_COUNT = 1 << 16  # feature descriptors reach a few hundred (VFH: 308, SHOT: 352)
 _PCD_KEYS = ("VERSION", "FIELDS", "SIZE", "TYPE", "COUNT", "WIDTH", "HEIGHT", "VIEWPOINT", "POINTS", "DATA")
 
 
@@ -914,8 +915,10 @@ def _parse_pcd(buf: bytes | bytearray, ctx: _Ctx) -> np.ndarray:
                 f"PCD header line {tline}: field '{fields[j]}' has unsupported TYPE {_short(types_s[j])} "
                 f"with SIZE {size} (expected I/U with 1/2/4/8 bytes or F with 2/4/8)"
             )
-        if count < 1:
-            raise ctx.bad(f"PCD header line {cline}: field '{fields[j]}' has COUNT {count}; must be >= 1")
+        if not 1 <= count <= _PCD_MAX_COUNT:
+            raise ctx.bad(
+                f"PCD header line {cline}: field '{fields[j]}' has COUNT {count}; must be 1..{_PCD_MAX_COUNT}"
+            )
         codes.append({"I": "<i", "U": "<u", "F": "<f"}[t] + str(size))
         counts.append(count)
     try:
@@ -1087,7 +1090,9 @@ def _npy_header(fp: io.RawIOBase | io.BufferedIOBase | object, ctx: _Ctx, what: 
         elif version == (2, 0):
             shape, fortran, dtype = fmtmod.read_array_header_2_0(fp)
         else:
-            raise ctx.unsupported(f"{what} uses NPY format version {version[0]}.{version[1]}; 1.0 and 2.0 are supported")
+            raise ctx.unsupported(
+                f"{what} uses NPY format version {version[0]}.{version[1]}; 1.0 and 2.0 are supported"
+            )
     except DiffRegError:
         raise
     except Exception as exc:  # numpy raises ValueError/SyntaxError/TypeError/... for malformed headers

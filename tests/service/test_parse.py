@@ -456,6 +456,8 @@ def test_pcd_header_errors():
     raises(BadInput, good.replace(b"POINTS 10", b"POINTS ten"), match="is not an integer")
     raises(BadInput, good.replace(b"\nDATA binary\n", b"\n"), match="no DATA line")
     raises(BadInput, good.replace(b"WIDTH 10", b"WITDH 10"), match="unknown keyword")
+    raises(BadInput, good.replace(b"COUNT 1 1 1 1 3", b"COUNT 1 1 1 1 3000000000"), match="COUNT 3000000000")
+    raises(BadInput, good.replace(b"COUNT 1 1 1 1 3", b"COUNT 1 1 1 1 0"), match="COUNT 0")
 
 
 def test_pcd_declared_count_too_large_before_body():
@@ -858,3 +860,35 @@ def test_fuzz_mutations_raise_only_service_errors(name, no_safety_net):
             assert np.isfinite(out).all() and out.shape[0] <= 100_000
             outcomes["ok"] += 1
     assert outcomes["err"] > 0
+
+
+_HEADER_WORDS = ["ply", "format", "ascii", "binary_little_endian", "binary_big_endian", "element", "vertex", "face",
+                 "property", "list", "uchar", "int", "float", "double", "x", "y", "z", "end_header", "-1", "0", "3",
+                 "99999999999", "1e3", "FIELDS", "SIZE", "TYPE", "COUNT", "WIDTH", "HEIGHT", "POINTS", "DATA",
+                 "binary", "binary_compressed", "F", "U", "I", "8", "2", "_", "nan", "", "\n"]  # fmt: skip
+
+
+@pytest.mark.parametrize("name", ["ply_le", "ply_be", "ply_ascii", "pcd_ascii", "pcd_binary", "pcd_compressed", "pts"])
+def test_fuzz_header_tokens(name, no_safety_net):
+    """Replace header tokens with other header keywords / odd numbers: deeper header paths than byte flips."""
+    data, filename = _fuzz_corpus()[name]
+    if name.startswith("ply"):
+        cut = data.index(b"end_header\n") + 11
+    elif name.startswith("pcd"):
+        cut = data.index(b"\nDATA ") + 1
+        cut = data.index(b"\n", cut) + 1
+    else:
+        cut = 60
+    head, body = data[:cut].decode("latin-1"), data[cut:]
+    rnd = random.Random(zlib.crc32(name.encode()) + 1)
+    for _ in range(300):
+        toks = head.split(" ")
+        for _ in range(rnd.randint(1, 4)):
+            toks[rnd.randrange(len(toks))] = rnd.choice(_HEADER_WORDS) + rnd.choice(["", "\n", " "])
+        mutated = " ".join(toks).encode("latin-1") + body
+        try:
+            out = parse_cloud(mutated, filename, max_points=100_000, max_decompressed_bytes=4 << 20)
+        except DiffRegError as exc:
+            assert isinstance(exc, (BadInput, TooLarge)) and exc.detail.startswith("cloud: ")
+        else:
+            assert out.dtype == np.float64 and out.shape[1] == 3 and np.isfinite(out).all()

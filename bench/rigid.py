@@ -1,0 +1,233 @@
+"""Rigid benchmark: diffreg vs Open3D FPFH + RANSAC (and + ICP) on the same pairs, in one run.
+
+    python bench/rigid.py                        # -> bench/results/rigid.json, bench/results/rigid.png
+    python bench/rigid.py --pairs-per-split 20   # quicker
+
+Pairs:
+  * real: the five 3DMatch pairs in ../shared/data/real/3dmatch_redkitchen (read at run time, never copied);
+    the source is also moved by a random rotation and a translation of up to 2 m (seeded), because these
+    pairs start nearly aligned and an identity answer would pass.
+  * synthetic: held-out scenes (models.data.synthetic.TEST_SEEDS, never trained on), split by overlap
+    (10-30 % and > 30 %); the source is in a random SO(3) frame plus up to 2 m of translation.
+Metrics: registration recall (RRE < 15 deg and RTE < 0.3 m), median RRE / RTE over all pairs and over the
+successful ones, inlier ratio of the method's correspondences at 0.1 m, time per pair (s, in-process,
+excluding file parsing).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from service.pipeline import RegistrationPipeline  # noqa: E402
+from service.pipeline.parse import parse_cloud  # noqa: E402
+from service.pipeline.pose import apply_transform, rotation_error_deg  # noqa: E402
+
+REAL = ROOT.parent / "shared" / "data" / "real" / "3dmatch_redkitchen"
+RRE_MAX, RTE_MAX, INLIER_DIST = 15.0, 0.3, 0.1
+
+
+def random_motion(rng: np.random.Generator, max_t: float = 2.0) -> np.ndarray:
+    """Uniform rotation and a translation of up to max_t: -> (4, 4)."""
+    from models.data.synthetic import random_rotation
+    t = np.eye(4)
+    t[:3, :3] = random_rotation(rng)
+    d = rng.normal(size=3)
+    t[:3, 3] = d / np.linalg.norm(d) * rng.uniform(0, max_t)
+    return t
+
+
+def real_pairs(rng: np.random.Generator, moved: bool) -> list[dict[str, Any]]:
+    meta = json.loads((REAL / "pairs.json").read_text())
+    out = []
+    for p in meta["pairs"]:
+        src = parse_cloud((REAL / p["source"]).read_bytes(), p["source"])
+        ref = parse_cloud((REAL / p["target"]).read_bytes(), p["target"])
+        gt = np.asarray(p["T_source_to_target"], dtype=np.float64)
+        name = p["name"]
+        if moved:
+            m = random_motion(rng)
+            src, gt, name = apply_transform(m, src), gt @ np.linalg.inv(m), name + "+moved"
+        out.append({"name": name, "src": src, "ref": ref, "gt": gt, "overlap": p["overlap_gt_overlap_log"]})
+    return out
+
+
+def synthetic_pairs(count: int, lo: float, hi: float, rng: np.random.Generator) -> list[dict[str, Any]]:
+    """``count`` held-out pairs with overlap in [lo, hi), at most 3 per scene, scanning TEST_SEEDS in order."""
+    from models.data.synthetic import TEST_SEEDS, make_scene_fragments, sample_pairs
+    out: list[dict[str, Any]] = []
+    for seed in TEST_SEEDS:
+        if len(out) >= count:
+            break
+        frags = make_scene_fragments(seed)
+        for p in sample_pairs(frags, np.random.default_rng(seed), 3, min_overlap=lo, max_overlap=hi, scene_seed=seed):
+            if len(out) >= count:
+                break
+            m = random_motion(rng)
+            out.append({"name": f"scene{seed}", "src": apply_transform(m, p.src.astype(np.float64)),
+                        "ref": p.ref.astype(np.float64), "gt": p.T_src_to_ref @ np.linalg.inv(m), "overlap": p.overlap})
+    return out
+
+
+def errors(est: np.ndarray, gt: np.ndarray) -> tuple[float, float]:
+    return rotation_error_deg(est[:3, :3], gt[:3, :3]), float(np.linalg.norm(est[:3, 3] - gt[:3, 3]))
+
+
+def inlier_ratio(src: np.ndarray, ref: np.ndarray, corr: np.ndarray, gt: np.ndarray) -> float:
+    if len(corr) == 0:
+        return 0.0
+    s = apply_transform(gt, src[corr[:, 0].astype(int)])
+    return float((np.linalg.norm(s - ref[corr[:, 1].astype(int)], axis=1) < INLIER_DIST).mean())
+
+
+def run_diffreg(pipe: RegistrationPipeline, num_steps: int | None) -> Callable[[dict[str, Any]], dict[str, Any]]:
+    def run(p: dict[str, Any]) -> dict[str, Any]:
+        t0 = time.perf_counter()
+        r = pipe.register(p["src"], p["ref"], num_steps=num_steps, seed=0)
+        dt = time.perf_counter() - t0
+        return {"T": r.transformation, "time_s": dt, "ir": inlier_ratio(p["src"], p["ref"], r.correspondences, p["gt"])}
+    return run
+
+
+def run_open3d(icp: bool, voxel: float = 0.05) -> Callable[[dict[str, Any]], dict[str, Any]]:
+    """Open3D's documented global registration recipe (FPFH + RANSAC on features), optional point-to-plane ICP."""
+    import open3d as o3d
+    reg = o3d.pipelines.registration
+
+    def prep(pts: np.ndarray) -> tuple[Any, Any]:
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+        pc = pc.voxel_down_sample(voxel)
+        pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel, max_nn=30))
+        f = reg.compute_fpfh_feature(pc, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100))
+        return pc, f
+
+    def run(p: dict[str, Any]) -> dict[str, Any]:
+        o3d.utility.random.seed(0)
+        t0 = time.perf_counter()
+        s, fs = prep(p["src"])
+        r, fr = prep(p["ref"])
+        res = reg.registration_ransac_based_on_feature_matching(
+            s, r, fs, fr, True, 1.5 * voxel, reg.TransformationEstimationPointToPoint(False), 3,
+            [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * voxel)],
+            reg.RANSACConvergenceCriteria(100000, 0.999))
+        T = np.asarray(res.transformation).copy()
+        if icp:
+            T = np.asarray(reg.registration_icp(s, r, 0.4 * voxel * 2, T,
+                                                reg.TransformationEstimationPointToPlane()).transformation).copy()
+        dt = time.perf_counter() - t0
+        # inlier ratio of the feature correspondences (mutual nearest FPFH neighbours)
+        a, b = np.asarray(fs.data).T, np.asarray(fr.data).T
+        from scipy.spatial import cKDTree
+        _, j = cKDTree(b).query(a, k=1)
+        _, i = cKDTree(a).query(b, k=1)
+        mutual = np.where(i[j] == np.arange(len(a)))[0]
+        corr = np.stack([mutual, j[mutual]], 1)
+        ir = inlier_ratio(np.asarray(s.points), np.asarray(r.points), corr, p["gt"])
+        return {"T": T, "time_s": dt, "ir": ir}
+    return run
+
+
+def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    rre = np.array([r["rre"] for r in rows])
+    rte = np.array([r["rte"] for r in rows])
+    ok = (rre < RRE_MAX) & (rte < RTE_MAX)
+    return {"pairs": len(rows), "recall": float(ok.mean()) if len(rows) else 0.0,
+            "median_rre_deg": float(np.median(rre)) if len(rows) else None,
+            "median_rte_m": float(np.median(rte)) if len(rows) else None,
+            "median_rre_deg_ok": float(np.median(rre[ok])) if ok.any() else None,
+            "median_rte_m_ok": float(np.median(rte[ok])) if ok.any() else None,
+            "mean_inlier_ratio": float(np.mean([r["ir"] for r in rows])) if rows else 0.0,
+            "median_time_s": float(np.median([r["time_s"] for r in rows])) if rows else None}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--model-dir", type=Path, default=ROOT / "artifacts" / "diffreg-pc2pc-0.1.0")
+    ap.add_argument("--pairs-per-split", type=int, default=100)
+    ap.add_argument("--num-steps", type=int, default=None, help="DDIM steps (default: the model's)")
+    ap.add_argument("--no-open3d", action="store_true")
+    ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "rigid.json")
+    args = ap.parse_args()
+
+    pipe = RegistrationPipeline.load(args.model_dir, threads=2)
+    methods: dict[str, Callable[[dict[str, Any]], dict[str, Any]]] = {"diffreg": run_diffreg(pipe, args.num_steps)}
+    if not args.no_open3d:
+        methods["open3d_fpfh_ransac"] = run_open3d(icp=False)
+        methods["open3d_fpfh_ransac_icp"] = run_open3d(icp=True)
+
+    rng = np.random.default_rng(2026)
+    splits: dict[str, list[dict[str, Any]]] = {}
+    if (REAL / "pairs.json").exists():
+        splits["real_3dmatch"] = real_pairs(rng, moved=False)
+        splits["real_3dmatch_moved"] = real_pairs(rng, moved=True)
+    else:
+        print(f"note: {REAL} not found; real pairs skipped")
+    splits["synthetic_overlap_10_30"] = synthetic_pairs(args.pairs_per_split, 0.1, 0.3, rng)
+    splits["synthetic_overlap_30_100"] = synthetic_pairs(args.pairs_per_split, 0.3, 1.01, rng)
+
+    results: dict[str, Any] = {"splits": {}, "per_pair": {}}
+    for split, pairs in splits.items():
+        results["splits"][split] = {}
+        results["per_pair"][split] = []
+        rows_by: dict[str, list[dict[str, Any]]] = {m: [] for m in methods}
+        for k, p in enumerate(pairs):
+            entry: dict[str, Any] = {"name": p["name"], "overlap": round(float(p["overlap"]), 4)}
+            for mname, fn in methods.items():
+                out = fn(p)
+                rre, rte = errors(out["T"], p["gt"])
+                rows_by[mname].append({"rre": rre, "rte": rte, "ir": out["ir"], "time_s": out["time_s"]})
+                entry[mname] = {"rre_deg": round(rre, 3), "rte_m": round(rte, 4), "inlier_ratio": round(out["ir"], 4),
+                                "time_s": round(out["time_s"], 3)}
+            results["per_pair"][split].append(entry)
+            msg = "  ".join(f"{m}: {e['rre_deg']:.1f}deg {e['rte_m']:.2f}m {e['time_s']:.2f}s"
+                            for m, e in entry.items() if isinstance(e, dict))
+            print(f"[{split} {k + 1}/{len(pairs)}] {p['name']} ov={p['overlap']:.2f}  {msg}", flush=True)
+        for mname, rows in rows_by.items():
+            results["splits"][split][mname] = summarise(rows)
+        print(split, json.dumps(results["splits"][split], indent=1))
+    results["meta"] = {"model": pipe.info()["model_name"], "version": pipe.info()["version"],
+                       "num_steps": args.num_steps or pipe.info()["default_num_steps"],
+                       "machine": f"{platform.machine()}, {__import__('os').cpu_count()} cpus", "python": platform.python_version(),
+                       "command": "python bench/rigid.py " + " ".join(sys.argv[1:]),
+                       "criteria": f"RRE < {RRE_MAX} deg and RTE < {RTE_MAX} m; inlier at {INLIER_DIST} m"}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(results, indent=1) + "\n")
+    plot(results, args.out.with_suffix(".png"))
+    print(f"wrote {args.out} and {args.out.with_suffix('.png')}")
+
+
+def plot(results: dict[str, Any], path: Path) -> None:
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print("matplotlib missing: no plot")
+        return
+    splits = list(results["splits"])
+    methods = list(next(iter(results["splits"].values())))
+    fig, ax = plt.subplots(figsize=(9, 4))
+    w = 0.8 / len(methods)
+    for k, m in enumerate(methods):
+        vals = [results["splits"][s][m]["recall"] * 100 for s in splits]
+        ax.bar(np.arange(len(splits)) + k * w, vals, w, label=m)
+    ax.set_xticks(np.arange(len(splits)) + w * (len(methods) - 1) / 2, [s.replace("_", "\n") for s in splits], fontsize=8)
+    ax.set_ylabel("registration recall (%)")
+    ax.set_ylim(0, 105)
+    ax.legend(fontsize=8)
+    ax.set_title("rigid registration: RRE < 15 deg and RTE < 0.3 m")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,30 @@
+"""Training smoke test: the one-command trainer runs end to end on a tiny config and resumes."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("torch")
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_tiny_training_runs_and_resumes(tmp_path: Path) -> None:
+    base = [sys.executable, "-m", "models.train", "--tiny", "--name", f"smoke-{tmp_path.name}", "--scenes", "2",
+            "--val-every", "1000", "--ckpt-every", "5", "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "out")]
+    subprocess.run(base + ["--steps", "6"], cwd=ROOT, check=True, capture_output=True, timeout=600)
+    subprocess.run(base + ["--steps", "10", "--resume"], cwd=ROOT, check=True, capture_output=True, timeout=600)
+    run = ROOT / "runs" / f"smoke-{tmp_path.name}"
+    try:
+        import torch
+        ck = torch.load(tmp_path / "out" / "diffreg-pc2pc-tiny-0.0.0.pt", weights_only=False)
+        assert ck["step"] == 10 and "optimizer" not in ck
+        assert ck["config"]["model_name"] == "diffreg-pc2pc-tiny"
+        lines = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
+        assert any("val" in x for x in lines)                                # validation ran at the last step
+    finally:
+        import shutil
+        shutil.rmtree(run, ignore_errors=True)
