@@ -7,7 +7,7 @@ PORT    ?= 8000
 MODEL   ?= artifacts/diffreg-pc2pc-0.1.0
 CKPT    ?= models/checkpoints/diffreg-pc2pc-0.1.0.pt
 
-.PHONY: serve test test-all train export bench golden install-service install-dev clean
+.PHONY: serve test test-all train export bench golden install-service install-dev system-deps clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -22,7 +22,14 @@ install-dev: $(BIN)/python
 serve: install-service            ## serve the committed model on 127.0.0.1:8000
 	DIFFREG_MODEL_DIR=$(MODEL) $(BIN)/python -m service --host $(HOST) --port $(PORT)
 
-test: install-dev                 ## the CI test command (everything but @slow)
+system-deps:                      ## nginx + docker-compose for the deployment tests (Debian, as root)
+	@if ! command -v nginx >/dev/null 2>&1 && [ ! -x /usr/sbin/nginx ] || ! command -v docker-compose >/dev/null 2>&1; then \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq nginx docker-compose >/dev/null; \
+	  else echo "note: nginx/docker-compose missing and not root: those deployment tests will skip"; fi; \
+	fi
+
+test: install-dev system-deps     ## the CI test command (everything but @slow)
 	$(BIN)/python -m pytest -q -m "not slow"
 
 test-all: install-dev

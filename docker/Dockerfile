@@ -1,0 +1,25 @@
+# diffreg service image: the committed ONNX artifacts + the `service` extra (no torch), non-root.
+# Build from the repository root:  docker build -f docker/Dockerfile -t diffreg:0.1.0 .
+FROM python:3.11-slim AS build
+WORKDIR /src
+COPY pyproject.toml README.md ./
+COPY service ./service
+RUN python -m venv /opt/venv && /opt/venv/bin/pip install --no-cache-dir --upgrade pip \
+ && /opt/venv/bin/pip install --no-cache-dir '.[service]'
+
+FROM python:3.11-slim
+RUN useradd --system --uid 10001 --home /app diffreg
+WORKDIR /app
+COPY --from=build /opt/venv /opt/venv
+COPY service ./service
+COPY artifacts/diffreg-pc2pc-0.1.0 ./artifacts/diffreg-pc2pc-0.1.0
+ENV PATH=/opt/venv/bin:$PATH \
+    PYTHONUNBUFFERED=1 \
+    DIFFREG_MODEL_DIR=/app/artifacts/diffreg-pc2pc-0.1.0 \
+    DIFFREG_ORT_THREADS=2
+USER diffreg
+EXPOSE 8000
+HEALTHCHECK --interval=10s --timeout=3s --start-period=20s --retries=3 \
+  CMD python -c "import urllib.request,sys; sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=2).status == 200 else 1)"
+# the same command `make serve` runs (tests/test_deploy.py checks they agree)
+CMD ["python", "-m", "service", "--host", "0.0.0.0", "--port", "8000"]
