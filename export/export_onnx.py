@@ -44,7 +44,8 @@ PARITY_RTOL, PARITY_ATOL = 1e-4, 1e-5
 
 DYNAMIC = {
     "backbone": {"src_patch_feats": {0: "num_src"}, "src_point_feats": {0: "num_src"}, "src_points_c": {0: "num_src"},
-                 "ref_patch_feats": {0: "num_ref"}, "ref_point_feats": {0: "num_ref"}, "ref_points_c": {0: "num_ref"},
+                 "src_normals_c": {0: "num_src"}, "ref_patch_feats": {0: "num_ref"}, "ref_point_feats": {0: "num_ref"},
+                 "ref_points_c": {0: "num_ref"}, "ref_normals_c": {0: "num_ref"},
                  "src_feats": {0: "num_src"}, "ref_feats": {0: "num_ref"}},
     "denoiser": {"x_t": {0: "num_src", 1: "num_ref"}, "src_feats": {0: "num_src"}, "ref_feats": {0: "num_ref"},
                  "src_points_c": {0: "num_src"}, "ref_points_c": {0: "num_ref"},

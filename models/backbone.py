@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from models.layers import AttentionLayer, DistanceBias
+from models.layers import AttentionLayer, GeometricEmbedding
 
 
 class PatchEncoder(nn.Module):
@@ -28,26 +28,27 @@ class PatchEncoder(nn.Module):
 
 
 class Backbone(nn.Module):
-    """(src patch, src point feats, src xyz, ref ...) -> src_feats (N, d), ref_feats (M, d)."""
+    """(src patch, point feats, xyz, normals, ref ...) -> src_feats (N, d), ref_feats (M, d)."""
 
     def __init__(self, patch_dim: int, point_dim: int, hidden: int, dim: int, num_heads: int,
-                 blocks: tuple[str, ...], num_rbf: int, rbf_max: float) -> None:
+                 blocks: tuple[str, ...], rel_dim: int, rel_freqs: int, rel_sigma: float) -> None:
         super().__init__()
         self.encoder = PatchEncoder(patch_dim, point_dim, hidden, dim)
+        self.geo = GeometricEmbedding(rel_dim, rel_freqs, rel_sigma)
         self.blocks = tuple(blocks)
-        self.layers = nn.ModuleList([AttentionLayer(dim, num_heads) for _ in blocks])
-        self.bias = nn.ModuleList([DistanceBias(num_heads, num_rbf, rbf_max) if b == "self" else nn.Identity()
-                                   for b in blocks])
+        self.layers = nn.ModuleList([AttentionLayer(dim, num_heads, rel_dim if b == "self" else 0) for b in blocks])
 
-    def forward(self, src_patch: torch.Tensor, src_point: torch.Tensor, src_xyz: torch.Tensor,
-                ref_patch: torch.Tensor, ref_point: torch.Tensor, ref_xyz: torch.Tensor
+    def forward(self, src_patch: torch.Tensor, src_point: torch.Tensor, src_xyz: torch.Tensor, src_normals: torch.Tensor,
+                ref_patch: torch.Tensor, ref_point: torch.Tensor, ref_xyz: torch.Tensor, ref_normals: torch.Tensor
                 ) -> tuple[torch.Tensor, torch.Tensor]:
         fs = self.encoder(src_patch, src_point)                            # (N, d)
         fr = self.encoder(ref_patch, ref_point)                            # (M, d)
-        for kind, layer, bias in zip(self.blocks, self.layers, self.bias):
+        geo_s = self.geo(src_xyz, src_normals)                             # (N, N, rel_dim), shared by the layers
+        geo_r = self.geo(ref_xyz, ref_normals)                             # (M, M, rel_dim)
+        for kind, layer in zip(self.blocks, self.layers):
             if kind == "self":
-                fs = layer(fs, fs, bias=bias(src_xyz))
-                fr = layer(fr, fr, bias=bias(ref_xyz))
+                fs = layer(fs, fs, rel=geo_s)
+                fr = layer(fr, fr, rel=geo_r)
             else:                                                          # sequential: ref sees updated src
                 fs = layer(fs, fr)
                 fr = layer(fr, fs)

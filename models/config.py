@@ -34,8 +34,9 @@ class BackboneConfig:
     feat_dim: int = 96                 # d; divisible by 6 (rotary PE) and by num_heads
     num_heads: int = 4
     blocks: tuple[str, ...] = ("self", "cross", "self", "cross")
-    num_rbf: int = 8                   # distance embedding bins for geometric self-attention
-    rbf_max: float = 3.0               # m
+    rel_dim: int = 16                  # pairwise geometric embedding (point-pair feature) width
+    rel_freqs: int = 6                 # distance sinusoids
+    rel_sigma: float = 0.2             # m, distance scale of the sinusoids
 
 
 @dataclass(frozen=True)
@@ -139,7 +140,7 @@ def tiny_config() -> DiffRegConfig:
     return DiffRegConfig(
         model_name="diffreg-pc2pc-tiny",
         version="0.0.0",
-        backbone=BackboneConfig(hidden_dim=16, feat_dim=24, num_heads=2, blocks=("self", "cross")),
+        backbone=BackboneConfig(hidden_dim=16, feat_dim=24, num_heads=2, blocks=("self", "cross"), rel_dim=8),
         denoiser=DenoiserConfig(feat_dim=24, num_heads=2, blocks=("self", "cross"), time_embed_dim=8),
         diffusion=DiffusionConfig(num_inference_steps=4),
     )

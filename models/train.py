@@ -46,10 +46,17 @@ def pair_tensors(p: TrainPair) -> dict[str, torch.Tensor]:
         gt[torch.from_numpy(p.matches[:, 0]), torch.from_numpy(p.matches[:, 1])] = 1.0
     return {
         "src_patch": torch.from_numpy(p.src.patch_feats), "src_point": torch.from_numpy(p.src.point_feats),
-        "src_xyz": torch.from_numpy(p.src.points_c), "ref_patch": torch.from_numpy(p.ref.patch_feats),
-        "ref_point": torch.from_numpy(p.ref.point_feats), "ref_xyz": torch.from_numpy(p.ref.points_c),
+        "src_xyz": torch.from_numpy(p.src.points_c), "src_normals": torch.from_numpy(p.src.normals_c),
+        "ref_patch": torch.from_numpy(p.ref.patch_feats), "ref_point": torch.from_numpy(p.ref.point_feats),
+        "ref_xyz": torch.from_numpy(p.ref.points_c), "ref_normals": torch.from_numpy(p.ref.normals_c),
         "gt": gt,
     }
+
+
+def backbone_args(b: dict[str, torch.Tensor]) -> tuple[torch.Tensor, ...]:
+    """The backbone's positional arguments, in the order of export.graphs.BACKBONE_INPUTS."""
+    return tuple(b[k] for k in ("src_patch", "src_point", "src_xyz", "src_normals",
+                                "ref_patch", "ref_point", "ref_xyz", "ref_normals"))
 
 
 class TrainStep(nn.Module):
@@ -61,7 +68,7 @@ class TrainStep(nn.Module):
 
     def forward(self, b: dict[str, torch.Tensor], t: int, g: torch.Generator) -> tuple[torch.Tensor, dict[str, float]]:
         m = self.model
-        fs, fr = m.backbone(b["src_patch"], b["src_point"], b["src_xyz"], b["ref_patch"], b["ref_point"], b["ref_xyz"])
+        fs, fr = m.backbone(*backbone_args(b))
         gt = b["gt"]
         x_t = q_sample(gt, t, self.alpha_bar, rigid_noise(tuple(gt.shape), g, self.noise_scale))
         x0, _ = m.denoiser(x_t, torch.tensor([float(t)]), fs, fr, b["src_xyz"], b["ref_xyz"])
@@ -74,7 +81,7 @@ class TrainStep(nn.Module):
 def register_pair(model: DiffReg, p: TrainPair, cfg: DiffRegConfig, num_steps: int, seed: int = 0) -> np.ndarray:
     """Torch reference inference (validation and parity): pair -> transform_src_to_ref (4, 4)."""
     b = pair_tensors(p)
-    fs, fr = model.backbone(b["src_patch"], b["src_point"], b["src_xyz"], b["ref_patch"], b["ref_point"], b["ref_xyz"])
+    fs, fr = model.backbone(*backbone_args(b))
     ab = alpha_bar_schedule(cfg.diffusion.num_train_timesteps, cfg.diffusion.beta_schedule, cfg.diffusion.cosine_s)
 
     def step(x: torch.Tensor, t: int) -> torch.Tensor:
@@ -127,7 +134,7 @@ def load_model(checkpoint: Path) -> tuple[DiffReg, DiffRegConfig]:
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--name", default="pc2pc")
-    ap.add_argument("--steps", type=int, default=15000)
+    ap.add_argument("--steps", type=int, default=9000)
     ap.add_argument("--scenes", type=int, default=400, help="training scenes (8 fragments each)")
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--val-every", type=int, default=1500)

@@ -46,6 +46,7 @@ def build_scene(seed: int, pre: dict[str, Any], cache_dir: Path, keep_fine: bool
         t_c[:3, 3] = center
         arrays[f"T{f_i}"] = frag.T_frag_to_world @ t_c                     # centred frame -> world
         arrays[f"pc{f_i}"], arrays[f"patch{f_i}"], arrays[f"pt{f_i}"] = ci.points_c, ci.patch_feats, ci.point_feats
+        arrays[f"nc{f_i}"] = ci.normals_c
         if keep_fine:
             arrays[f"pf{f_i}"] = ci.points_f
         arrays[f"raw{f_i}"] = frag.points[:: max(1, len(frag.points) // 20000)]  # for overlap only
@@ -99,7 +100,7 @@ class TrainPair:
 
 def _rotated(ci: CloudInputs, r: np.ndarray) -> CloudInputs:
     return CloudInputs((ci.points_f @ r.T).astype(np.float32), (ci.points_c @ r.T).astype(np.float32),
-                       ci.patch_feats, ci.point_feats)
+                       ci.patch_feats, ci.point_feats, (ci.normals_c @ r.T).astype(np.float32))
 
 
 class PairSampler:
@@ -125,7 +126,7 @@ class PairSampler:
 
     def _fragment(self, z: Any, i: int) -> CloudInputs:
         pf = z.get(f"pf{i}", np.zeros((0, 3), np.float32))
-        return CloudInputs(pf, z[f"pc{i}"], z[f"patch{i}"], z[f"pt{i}"])
+        return CloudInputs(pf, z[f"pc{i}"], z[f"patch{i}"], z[f"pt{i}"], z[f"nc{i}"])
 
     def get(self, f_i: int, i: int, j: int, ov: float, rng: np.random.Generator) -> TrainPair:
         z = self._scene(f_i)

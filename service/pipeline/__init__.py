@@ -62,6 +62,23 @@ def _translation(c: NDArray[np.float64]) -> NDArray[np.float64]:
     return t
 
 
+def backbone_feed(src: CloudInputs, ref: CloudInputs) -> dict[str, NDArray[np.float32]]:
+    """The backbone graph's inputs (names as in the manifest) for a pair of prepared clouds."""
+    return {"src_patch_feats": src.patch_feats, "src_point_feats": src.point_feats, "src_points_c": src.points_c,
+            "src_normals_c": src.normals_c, "ref_patch_feats": ref.patch_feats, "ref_point_feats": ref.point_feats,
+            "ref_points_c": ref.points_c, "ref_normals_c": ref.normals_c}
+
+
+def _input_index(ci: CloudInputs, sp_idx: NDArray[np.float64], tree: cKDTree) -> NDArray[np.int64]:
+    """Superpoint indices -> index of an uploaded point in the fine voxel nearest to each superpoint."""
+    if len(sp_idx) == 0:
+        return np.zeros(0, dtype=np.int64)
+    _, j = tree.query(ci.points_c[sp_idx.astype(np.int64)])
+    if ci.points_f_index is None:
+        raise RuntimeError("CloudInputs built without points_f_index")
+    return ci.points_f_index[np.asarray(j, dtype=np.int64)]
+
+
 class RegistrationPipeline:
     """Loaded once per process (the lifespan); ``register`` is thread-safe (ORT sessions are)."""
 
@@ -100,9 +117,7 @@ class RegistrationPipeline:
             src = self._prepare(src64 - c_src, voxel_size, "source")
             ref = self._prepare(ref64 - c_ref, voxel_size, "target")
         with timer("backbone"):
-            bb = self.backbone.run(src_patch_feats=src.patch_feats, src_point_feats=src.point_feats,
-                                   src_points_c=src.points_c, ref_patch_feats=ref.patch_feats,
-                                   ref_point_feats=ref.point_feats, ref_points_c=ref.points_c)
+            bb = self.backbone.run(**backbone_feed(src, ref))
         schedule = DdimSchedule.from_manifest(self.manifest.data["schedule"], num_steps)
         feats = {"src_feats": bb["src_feats"], "ref_feats": bb["ref_feats"],
                  "src_points_c": src.points_c, "ref_points_c": ref.points_c}
@@ -117,7 +132,7 @@ class RegistrationPipeline:
             rr = ransac_rigid(s_pts, r_pts, corr[:, 2], float(pose_cfg["inlier_threshold"]),
                               int(pose_cfg["ransac_iterations"]), np.random.default_rng(seed))
             transform_c = rr.transform_src_to_ref
-        ref_tree = cKDTree(ref.points_f)
+        ref_tree, src_tree = cKDTree(ref.points_f), cKDTree(src.points_f)
         if refine:
             with timer("refine"):
                 transform_c = icp_point_to_point(src.points_f.astype(np.float64), ref_tree,
@@ -126,9 +141,8 @@ class RegistrationPipeline:
         with timer("evaluate"):
             vs = float(voxel_size or cfg["preprocess"]["voxel_size"])
             fitness, rmse = fitness_rmse(src.points_f.astype(np.float64), ref_tree, transform_c, 2.0 * vs)
-            # report correspondences as indices of the uploaded points nearest to each superpoint
-            _, src_idx = cKDTree(src64 - c_src).query(src.points_c[corr[:, 0].astype(np.int64)].astype(np.float64))
-            _, ref_idx = cKDTree(ref64 - c_ref).query(ref.points_c[corr[:, 1].astype(np.int64)].astype(np.float64))
+            src_idx = _input_index(src, corr[:, 0], src_tree)
+            ref_idx = _input_index(ref, corr[:, 1], ref_tree)
         uncentre = lambda t: _translation(c_ref) @ t @ _translation(-c_src)  # noqa: E731
         timer.ms["total"] = round(sum(timer.ms.values()), 2)
         return RegistrationResult(

@@ -30,18 +30,23 @@ POINT_FEAT_DIM = 4
 
 def voxel_downsample(points: NDArray[np.floating], voxel: float) -> NDArray[np.floating]:
     """Mean of the points in each occupied voxel: (n, 3) -> (m, 3), same dtype, m <= n, order by voxel key."""
+    return voxel_downsample_with_index(points, voxel)[0]
+
+
+def voxel_downsample_with_index(points: NDArray[np.floating], voxel: float) -> tuple[NDArray[np.floating], I64]:
+    """As ``voxel_downsample``, plus the index of one input point inside each voxel: -> (m, 3), (m,) int64."""
     if len(points) == 0:
-        return points
+        return points, np.zeros(0, dtype=np.int64)
     keys = np.floor(points / voxel).astype(np.int64)                       # (n, 3)
     keys -= keys.min(axis=0)
     dims = keys.max(axis=0) + 1
     flat = (keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2]      # (n,), unique per voxel
-    _, inv, counts = np.unique(flat, return_inverse=True, return_counts=True)
+    _, first, inv, counts = np.unique(flat, return_index=True, return_inverse=True, return_counts=True)
     out = np.zeros((len(counts), 3), dtype=np.float64)
     for a in range(3):
         out[:, a] = np.bincount(inv, weights=points[:, a], minlength=len(counts))
     out /= counts[:, None]
-    return out.astype(points.dtype)
+    return out.astype(points.dtype), first.astype(np.int64)
 
 
 def farthest_point_sample(points: F32, k: int) -> I64:
@@ -92,13 +97,16 @@ class CloudInputs:
     points_c: F32        # (N, 3) superpoints
     patch_feats: F32     # (N, k, PATCH_FEAT_DIM)
     point_feats: F32     # (N, POINT_FEAT_DIM)
+    normals_c: F32       # (N, 3) PCA normal of each superpoint's patch (sign arbitrary)
+    points_f_index: I64 | None = None  # (n_f,) an input point inside each fine voxel (for reporting indices)
 
 
 def patch_features(points_c: F64, feat_points: F64, feat_normals: F64, feat_eig: F64,
-                   patch_idx: I64, radius: float) -> tuple[F32, F32]:
+                   patch_idx: I64, radius: float) -> tuple[F32, F32, F32]:
     """Rotation- and normal-sign-invariant features of each superpoint's neighbourhood.
 
-    points_c (N, 3), feat_points/normals/eig (n, 3), patch_idx (N, k) -> patch (N, k, 7), point (N, 4).
+    points_c (N, 3), feat_points/normals/eig (n, 3), patch_idx (N, k) -> patch (N, k, 7), point (N, 4),
+    and the patch normals (N, 3) (rotation-covariant; the backbone only uses their |cos| with offsets).
     """
     neigh = feat_points[patch_idx]                                         # (N, k, 3)
     n_c, ev_c = pca_frames(neigh)                                          # (N, 3), (N, 3)
@@ -115,13 +123,13 @@ def patch_features(points_c: F64, feat_points: F64, feat_normals: F64, feat_eig:
                       np.abs(height) / radius, planarity_p], axis=2)       # (N, k, 7)
     spread = np.sqrt(ev_c.sum(axis=1)) / radius
     point = np.concatenate([eigen_features(ev_c), spread[:, None]], axis=1)  # (N, 4)
-    return patch.astype(np.float32), point.astype(np.float32)
+    return patch.astype(np.float32), point.astype(np.float32), n_c.astype(np.float32)
 
 
 def prepare_cloud(points: NDArray[np.floating], cfg: Mapping[str, Any]) -> CloudInputs:
     """Raw (n, 3) points in metres (already re-centred) -> CloudInputs, using ``config["preprocess"]`` values."""
     p = np.asarray(points, dtype=np.float64)
-    points_f = voxel_downsample(p, float(cfg["voxel_size"]))
+    points_f, f_index = voxel_downsample_with_index(p, float(cfg["voxel_size"]))
     feat = voxel_downsample(points_f, float(cfg["feature_voxel"]))
     nk = int(cfg["normal_k"])
     nidx = knn_indices(feat, feat, nk)                                     # (n, nk)
@@ -131,8 +139,8 @@ def prepare_cloud(points: NDArray[np.floating], cfg: Mapping[str, Any]) -> Cloud
     keep = farthest_point_sample(coarse.astype(np.float32), int(cfg["max_superpoints"]))
     points_c = coarse[np.sort(keep)]                                        # (N, 3)
     pidx = knn_indices(points_c, feat, int(cfg["patch_k"]))                # (N, k)
-    patch, point = patch_features(points_c, feat, normals, eig, pidx, float(cfg["patch_radius"]))
-    return CloudInputs(points_f.astype(np.float32), points_c.astype(np.float32), patch, point)
+    patch, point, n_c = patch_features(points_c, feat, normals, eig, pidx, float(cfg["patch_radius"]))
+    return CloudInputs(points_f.astype(np.float32), points_c.astype(np.float32), patch, point, n_c, f_index)
 
 
 def mutual_nn_matches(src_c: F64, ref_c: F64, radius: float) -> I64:

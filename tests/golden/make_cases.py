@@ -49,8 +49,8 @@ def main() -> None:
     ab = alpha_bar_schedule(cfg.diffusion.num_train_timesteps, cfg.diffusion.beta_schedule, cfg.diffusion.cosine_s)
     ts = inference_timesteps(cfg.diffusion.num_inference_steps, cfg.diffusion.num_train_timesteps)
     with torch.no_grad():
-        fs, fr = model.backbone(*(torch.from_numpy(a) for a in (s.patch_feats, s.point_feats, s.points_c,
-                                                              r.patch_feats, r.point_feats, r.points_c)))
+        fs, fr = model.backbone(*(torch.from_numpy(a) for a in (s.patch_feats, s.point_feats, s.points_c, s.normals_c,
+                                                              r.patch_feats, r.point_feats, r.points_c, r.normals_c)))
         x = torch.from_numpy(rigid_noise(np.random.default_rng(0), (len(s.points_c), len(r.points_c)),
                                          cfg.matching.noise_scale))
         x0s, warps = [], []

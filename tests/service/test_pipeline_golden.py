@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from service.pipeline import RegistrationPipeline
+from service.pipeline import RegistrationPipeline, backbone_feed
 from service.pipeline.ddim import DdimSchedule, ddim_step, rigid_noise
 from service.pipeline.preprocess import prepare_cloud
 
@@ -14,8 +14,7 @@ def test_golden_trajectory(golden_dir):
     pre = p.config["preprocess"]
     src, ref = case["src"], case["ref"]
     s, r = prepare_cloud(src - src.mean(0), pre), prepare_cloud(ref - ref.mean(0), pre)
-    bb = p.backbone.run(src_patch_feats=s.patch_feats, src_point_feats=s.point_feats, src_points_c=s.points_c,
-                        ref_patch_feats=r.patch_feats, ref_point_feats=r.point_feats, ref_points_c=r.points_c)
+    bb = p.backbone.run(**backbone_feed(s, r))
     for k in ("src_feats", "ref_feats"):
         np.testing.assert_allclose(bb[k], case[k], rtol=1e-4, atol=1e-4,
                                    err_msg=f"{k}: max abs diff {np.abs(bb[k] - case[k]).max():.3g}")

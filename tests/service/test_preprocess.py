@@ -73,8 +73,8 @@ def test_features_are_rotation_invariant(rng):
     n1, e1 = pca_frames(feat[nidx])
     rf = feat @ t[:3, :3].T
     n2, e2 = pca_frames(rf[nidx])
-    p1, q1 = patch_features(feat[:40], feat, n1, eigen_features(e1), nidx[:40], 0.3)
-    p2, q2 = patch_features(rf[:40], rf, n2, eigen_features(e2), nidx[:40], 0.3)
+    p1, q1, _ = patch_features(feat[:40], feat, n1, eigen_features(e1), nidx[:40], 0.3)
+    p2, q2, _ = patch_features(rf[:40], rf, n2, eigen_features(e2), nidx[:40], 0.3)
     np.testing.assert_allclose(p1, p2, atol=2e-4)
     np.testing.assert_allclose(q1, q2, atol=2e-4)
 
@@ -85,8 +85,8 @@ def test_features_are_normal_sign_invariant(rng):
     nidx = knn_indices(pts, pts, 16)
     n, e = pca_frames(pts[nidx])
     flip = np.where(rng.random(len(n)) < 0.5, -1.0, 1.0)[:, None]
-    p1, _ = patch_features(pts[:30], pts, n, eigen_features(e), nidx[:30], 0.3)
-    p2, _ = patch_features(pts[:30], pts, n * flip, eigen_features(e), nidx[:30], 0.3)
+    p1, _, _ = patch_features(pts[:30], pts, n, eigen_features(e), nidx[:30], 0.3)
+    p2, _, _ = patch_features(pts[:30], pts, n * flip, eigen_features(e), nidx[:30], 0.3)
     np.testing.assert_allclose(p1, p2, atol=1e-6)
 
 
