@@ -28,3 +28,18 @@ def test_tiny_training_runs_and_resumes(tmp_path: Path) -> None:
     finally:
         import shutil
         shutil.rmtree(run, ignore_errors=True)
+
+
+@pytest.mark.slow
+def test_tiny_training_under_torchrun_ddp(tmp_path: Path) -> None:
+    """torchrun with two gloo processes on CPU (slow: two interpreters with torch)."""
+    name = f"ddp-{tmp_path.name}"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "-m", "models.train", "--tiny",
+           "--name", name, "--steps", "4", "--scenes", "2", "--val-every", "1000", "--ckpt-every", "2",
+           "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "out")]
+    try:
+        subprocess.run(cmd, cwd=ROOT, check=True, capture_output=True, timeout=900)
+        assert (tmp_path / "out" / "diffreg-pc2pc-tiny-0.0.0.pt").exists()
+    finally:
+        import shutil
+        shutil.rmtree(ROOT / "runs" / name, ignore_errors=True)
