@@ -74,7 +74,7 @@ class TrainStep(nn.Module):
         x0, _ = m.denoiser(x_t, torch.tensor([float(t)]), fs, fr, b["src_xyz"], b["ref_xyz"])
         l_diff = focal_loss(x0, gt)
         l_single = focal_loss(m.single_pass(fs, fr), gt)
-        return l_diff + l_single, {"l_diff": float(l_diff), "l_single": float(l_single)}
+        return l_diff + l_single, {"l_diff": l_diff.item(), "l_single": l_single.item()}
 
 
 @torch.no_grad()
@@ -152,6 +152,8 @@ def main(argv: list[str] | None = None) -> None:
     if world > 1:
         dist.init_process_group("gloo")
     torch.set_num_threads(args.threads or max(1, (os.cpu_count() or 2) // world))
+    # Sinkhorn plans of a trained model are full of tiny probabilities; denormal floats made steps 3x slower
+    torch.set_flush_denormal(True)
     from models.config import tiny_config
     cfg = tiny_config() if args.tiny else DiffRegConfig()
     run_dir = ROOT / "runs" / args.name

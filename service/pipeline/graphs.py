@@ -23,6 +23,7 @@ class OrtGraph:
         so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
         so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         so.log_severity_level = 3
+        so.add_session_config_entry("session.set_denormal_as_zero", "1")  # tiny Sinkhorn mass: denormals are slow
         try:
             self.session = ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
         except Exception as e:  # a corrupt file: never become ready
