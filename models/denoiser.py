@@ -16,7 +16,7 @@ import math
 import torch
 from torch import nn
 
-from models.geometry import apply_rope, rope_cos_sin, rowcol_max_procrustes
+from models.geometry import apply_rope, mutual_max_procrustes, rope_cos_sin
 from models.layers import AttentionLayer
 from models.sinkhorn import sinkhorn_plan
 
@@ -49,7 +49,7 @@ class DenoiserStep(nn.Module):
         """Pose read off the noisy matrix: (N, M) -> R (3, 3), t (3,). No gradient (a data augmentation)."""
         with torch.no_grad():
             conf_t = sinkhorn_plan(x_t - x_t.min(), self.bin_score.detach(), self.iters)
-            return rowcol_max_procrustes(conf_t, src_xyz, ref_xyz, self.power_iterations)
+            return mutual_max_procrustes(conf_t, src_xyz, ref_xyz, self.power_iterations)
 
     def forward(self, x_t: torch.Tensor, t: torch.Tensor, src_feats: torch.Tensor, ref_feats: torch.Tensor,
                 src_xyz: torch.Tensor, ref_xyz: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -43,7 +43,12 @@ def weighted_procrustes(src: torch.Tensor, ref: torch.Tensor, w: torch.Tensor,
     mu_s = (w[:, None] * src).sum(0)
     mu_r = (w[:, None] * ref).sum(0)
     xs, yr = src - mu_s, ref - mu_r
-    s = (w[:, None] * xs).transpose(0, 1) @ yr                             # (3, 3)
+    r = rotation_from_correlation((w[:, None] * xs).transpose(0, 1) @ yr, num_squarings)
+    return r, mu_r - r @ mu_s
+
+
+def rotation_from_correlation(s: torch.Tensor, num_squarings: int = 12) -> torch.Tensor:
+    """Rotation maximising tr(R^T S) for S = sum w (x - mu_x)(y - mu_y)^T (Horn): (3, 3) -> (3, 3)."""
     a = horn_matrix(s)
     a = a + a.abs().sum() * torch.eye(4, dtype=a.dtype) + 1e-12 * torch.eye(4, dtype=a.dtype)  # PSD shift
     for _ in range(num_squarings):                                         # a -> a^(2^k), normalised
@@ -52,23 +57,28 @@ def weighted_procrustes(src: torch.Tensor, ref: torch.Tensor, w: torch.Tensor,
     col = torch.argmax((a * torch.eye(4, dtype=a.dtype)).sum(1))               # argmax of the diagonal (no Diagonal op)
     q = a[:, col]
     q = q / (q.norm() + 1e-30)
-    r = quaternion_to_matrix(q)
-    return r, mu_r - r @ mu_s
+    return quaternion_to_matrix(q)
 
 
-def rowcol_max_procrustes(conf: torch.Tensor, src: torch.Tensor, ref: torch.Tensor,
+def mutual_max_procrustes(conf: torch.Tensor, src: torch.Tensor, ref: torch.Tensor,
                           num_squarings: int = 12) -> tuple[torch.Tensor, torch.Tensor]:
-    """Pose from the plan's row and column maxima (N + M weighted pairs): conf (N, M) -> R (3, 3), t (3,).
+    """Pose from the plan's mutual maxima, weighted by their mass: conf (N, M) -> R (3, 3), t (3,).
 
-    The official code takes the top K = max(N, M) entries of the flattened plan; row/column maxima give a
-    comparable set of strong entries without a data-dependent TopK k, which keeps the graph shape-agnostic.
+    The official code takes the top K = max(N, M) entries of the flattened plan. Rows without a true match
+    still have a (random) maximum, and least squares is not robust to them; an entry that is the maximum of
+    both its row and its column is rarely noise. The weighted sums are matrix products over the masked plan,
+    so there is no data-dependent TopK k and the graph stays shape-agnostic.
     """
-    w_row, j = conf.max(dim=1)                                             # (N,)
-    w_col, i = conf.max(dim=0)                                             # (M,)
-    s = torch.cat([src, src[i]], 0)
-    r = torch.cat([ref[j], ref], 0)
-    w = torch.cat([w_row, w_col], 0).detach()
-    return weighted_procrustes(s.detach(), r.detach(), w, num_squarings)
+    conf = conf.detach()
+    row = conf.max(dim=1, keepdim=True).values                             # (N, 1)
+    col = conf.max(dim=0, keepdim=True).values                             # (1, M)
+    w = conf * ((conf >= row) & (conf >= col)).to(conf.dtype)              # (N, M), mutual maxima only
+    total = w.sum() + 1e-8
+    mu_s = (w.sum(1)[:, None] * src).sum(0) / total
+    mu_r = (w.sum(0)[:, None] * ref).sum(0) / total
+    s = (src - mu_s).transpose(0, 1) @ w @ (ref - mu_r) / total            # (3, 3) = sum w_ij x_i y_j^T
+    r = rotation_from_correlation(s, num_squarings)
+    return r, mu_r - r @ mu_s
 
 
 def rope_cos_sin(pos: torch.Tensor, dim: int, voxel: float) -> tuple[torch.Tensor, torch.Tensor]:

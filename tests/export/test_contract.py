@@ -23,7 +23,7 @@ ALLOWED_OPS = {"MatMul", "Gemm", "Add", "Sub", "Mul", "Div", "Relu", "Sigmoid", 
                "Expand", "Cast", "Cos", "Sin", "ArgMax", "LayerNormalization", "Max", "Min", "Clip", "Where", "Equal",
                "Flatten", "Range", "Split", "Identity", "Tile", "Less", "Greater", "Not", "ReduceL2", "GatherElements",
                "Mod", "Floor", "Sum", "Trilu", "EyeLike", "Einsum", "Erf", "Tanh", "Softplus", "Sign", "Reciprocal",
-               "ScatterND", "Mish", "HardSigmoid"}
+               "ScatterND", "Mish", "HardSigmoid", "GreaterOrEqual", "LessOrEqual", "And", "Or"}
 
 
 def artifact_dirs() -> list:
