@@ -39,7 +39,8 @@ train: install-dev                ## regenerate data, train the committed model 
 	$(BIN)/python -m models.train
 
 export: install-dev               ## checkpoint -> ONNX graphs + manifest (with parity check)
-	$(BIN)/python export/export_onnx.py --checkpoint $(CKPT) --out $(MODEL)
+	$(BIN)/python export/export_onnx.py --checkpoint $(CKPT) --out $(MODEL) \
+	  --set pose.ransac_iterations=50000 --set pose.min_confidence=0.0
 
 golden: install-dev               ## regenerate the tiny golden test artifacts (review the diff like code)
 	$(BIN)/python export/export_onnx.py --tiny-random --out tests/golden/tiny

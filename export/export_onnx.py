@@ -163,11 +163,25 @@ def export(model: DiffReg, cfg: DiffRegConfig, out: Path, source: str) -> dict[s
             shutil.rmtree(stage)
 
 
+def apply_overrides(cfg: DiffRegConfig, items: list[str]) -> DiffRegConfig:
+    """``pose.key=value`` overrides (only the pose section: it is read by the service, not baked into graphs)."""
+    d = cfg.to_dict()
+    for item in items:
+        key, _, value = item.partition("=")
+        section, _, name = key.partition(".")
+        if section != "pose" or name not in d["pose"]:
+            raise SystemExit(f"--set {item!r}: only pose.<key> with key in {sorted(d['pose'])}")
+        d["pose"][name] = type(d["pose"][name])(value)
+    return DiffRegConfig.from_dict(d)
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", type=Path, help="torch checkpoint written by models.train")
     ap.add_argument("--tiny-random", action="store_true", help="random-init tiny config, seed 0 (golden tests)")
     ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--set", action="append", default=[], metavar="pose.KEY=VALUE",
+                    help="override a service-side pose parameter (no effect on the graphs), e.g. pose.ransac_iterations=50000")
     args = ap.parse_args(argv)
     if args.tiny_random:
         torch.manual_seed(0)
@@ -179,6 +193,7 @@ def main(argv: list[str] | None = None) -> None:
         source = args.checkpoint.name
     else:
         ap.error("give --checkpoint or --tiny-random")
+    cfg = apply_overrides(cfg, args.set)
     m = export(model, cfg, args.out, source)
     print(f"wrote {args.out}: {', '.join(g['file'] for g in m['graphs'].values())}, manifest.json")
 

@@ -70,8 +70,8 @@ class DiffusionConfig:
 @dataclass(frozen=True)
 class PoseConfig:
     inlier_threshold: float = 0.1      # m, RANSAC inlier gate on coarse correspondences
-    ransac_iterations: int = 2000
-    min_confidence: float = 0.02       # drop correspondences with lower plan mass
+    ransac_iterations: int = 50000     # 3-point samples; most are rejected by the edge-length check first
+    min_confidence: float = 0.0        # drop correspondences with lower plan mass
     icp_max_distance: float = 0.05     # m
     icp_iterations: int = 20
 

@@ -22,9 +22,12 @@ class SinglePassHead(nn.Module):
         self.bin_score = nn.Parameter(torch.tensor(float(init_bin_score)))
         self.iters, self.dim = iters, dim
 
+    def scores(self, fs: torch.Tensor, fr: torch.Tensor) -> torch.Tensor:
+        """Similarity logits (N, M)."""
+        return self.proj(fs) @ self.proj(fr).transpose(0, 1) / math.sqrt(self.dim)
+
     def forward(self, fs: torch.Tensor, fr: torch.Tensor) -> torch.Tensor:
-        s = self.proj(fs) @ self.proj(fr).transpose(0, 1) / math.sqrt(self.dim)
-        return sinkhorn_plan(s, self.bin_score, self.iters)
+        return sinkhorn_plan(self.scores(fs, fr), self.bin_score, self.iters)
 
 
 class DiffReg(nn.Module):

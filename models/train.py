@@ -29,9 +29,10 @@ from models.config import DiffRegConfig
 from models.data.dataset import PairSampler, TrainPair, build_cache
 from models.data.synthetic import TRAIN_SEEDS
 from models.diffusion import ddim_sample, q_sample, rigid_noise
-from models.losses import focal_loss
+from models.losses import focal_loss, matching_nce
 from models.model import DiffReg
 from models.schedule import alpha_bar_schedule, inference_timesteps
+from models.sinkhorn import sinkhorn_plan
 from service.pipeline.pose import extract_correspondences, ransac_rigid, rotation_error_deg
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -49,7 +50,7 @@ def pair_tensors(p: TrainPair) -> dict[str, torch.Tensor]:
         "src_xyz": torch.from_numpy(p.src.points_c), "src_normals": torch.from_numpy(p.src.normals_c),
         "ref_patch": torch.from_numpy(p.ref.patch_feats), "ref_point": torch.from_numpy(p.ref.point_feats),
         "ref_xyz": torch.from_numpy(p.ref.points_c), "ref_normals": torch.from_numpy(p.ref.normals_c),
-        "gt": gt,
+        "gt": gt, "matches": torch.from_numpy(p.matches.astype(np.int64)).reshape(-1, 2),
     }
 
 
@@ -73,8 +74,11 @@ class TrainStep(nn.Module):
         x_t = q_sample(gt, t, self.alpha_bar, rigid_noise(tuple(gt.shape), g, self.noise_scale))
         x0, _ = m.denoiser(x_t, torch.tensor([float(t)]), fs, fr, b["src_xyz"], b["ref_xyz"])
         l_diff = focal_loss(x0, gt)
-        l_single = focal_loss(m.single_pass(fs, fr), gt)
-        return l_diff + l_single, {"l_diff": l_diff.item(), "l_single": l_single.item()}
+        scores = m.single_pass.scores(fs, fr)
+        l_single = focal_loss(sinkhorn_plan(scores, m.single_pass.bin_score, m.single_pass.iters), gt)
+        l_nce = matching_nce(scores, b["matches"])
+        return l_diff + l_single + 0.2 * l_nce, {"l_diff": l_diff.item(), "l_single": l_single.item(),
+                                                 "l_nce": l_nce.item()}
 
 
 @torch.no_grad()

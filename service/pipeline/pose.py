@@ -78,10 +78,24 @@ class RansacResult:
     num_hypotheses: int
 
 
+def _edge_consistent(src: F64, ref: F64, idx: NDArray[np.int64], ratio: float) -> NDArray[np.bool_]:
+    """Open3D's CorrespondenceCheckerBasedOnEdgeLength for many 3-point samples: (H, 3) -> (H,) bool.
+
+    A rigid motion keeps the triangle's side lengths, so samples whose sides disagree by more than the ratio
+    cannot be all inliers; rejecting them costs a few flops instead of a Kabsch and a K-point scoring."""
+    ok = np.ones(len(idx), dtype=bool)
+    for a, b in ((0, 1), (1, 2), (0, 2)):
+        ls = np.linalg.norm(src[idx[:, a]] - src[idx[:, b]], axis=1)
+        lr = np.linalg.norm(ref[idx[:, a]] - ref[idx[:, b]], axis=1)
+        ok &= (np.minimum(ls, lr) >= ratio * np.maximum(ls, lr)) & (ls > 1e-6)
+    return ok
+
+
 def ransac_rigid(src: F64, ref: F64, weights: F64, threshold: float, iterations: int,
-                 rng: np.random.Generator, batch: int = 500) -> RansacResult:
-    """RANSAC over correspondences (3-point samples drawn with probability ~ weight), scored by the summed
-    weight of inliers, then inlier-reweighted Procrustes: (K, 3), (K, 3), (K,) -> RansacResult."""
+                 rng: np.random.Generator, batch: int = 5000, edge_ratio: float = 0.9) -> RansacResult:
+    """RANSAC over correspondences (3-point samples drawn with probability ~ weight, pruned by the edge-length
+    check), scored by the summed weight of inliers, then inlier-reweighted Procrustes:
+    (K, 3), (K, 3), (K,) -> RansacResult."""
     k = len(src)
     if k < 3:
         return RansacResult(np.eye(4), np.zeros(k, dtype=bool), 0)
@@ -91,15 +105,18 @@ def ransac_rigid(src: F64, ref: F64, weights: F64, threshold: float, iterations:
     done = 0
     while done < iterations:
         h = min(batch, iterations - done)
-        idx = rng.choice(k, size=(h, 3), p=p)
-        r, t = _batched_kabsch(src[idx], ref[idx])
-        res = np.einsum("hij,kj->hki", r, src) + t[:, None, :] - ref[None]   # (h, K, 3)
-        inl = (res ** 2).sum(-1) < thr2                                       # (h, K)
-        score = inl.astype(np.float64) @ weights
-        b = int(np.argmax(score))
-        if score[b] > best_score:
-            best_score, best_t = float(score[b]), make_transform(r[b], t[b])
         done += h
+        idx = rng.choice(k, size=(h, 3), p=p)
+        idx = idx[_edge_consistent(src, ref, idx, edge_ratio)]
+        if len(idx) == 0:
+            continue
+        for c in range(0, len(idx), 512):                                   # bounded (512, K, 3) blocks
+            r, t = _batched_kabsch(src[idx[c:c + 512]], ref[idx[c:c + 512]])
+            res = np.einsum("hij,kj->hki", r, src) + t[:, None, :] - ref[None]   # (h, K, 3)
+            score = ((res ** 2).sum(-1) < thr2).astype(np.float64) @ weights      # (h,)
+            b = int(np.argmax(score))
+            if score[b] > best_score:
+                best_score, best_t = float(score[b]), make_transform(r[b], t[b])
     transform = best_t
     for _ in range(3):                                                     # refine on the inliers
         res = ((apply_transform(transform, src) - ref) ** 2).sum(1)

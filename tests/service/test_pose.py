@@ -82,3 +82,15 @@ def test_fitness_rmse_matches_definition(rng):
     assert f > 0.95 and abs(r - 0.01) < 0.005
     f2, _ = fitness_rmse(src + 10.0, cKDTree(ref), np.eye(4), 0.05)
     assert f2 == 0.0
+
+
+def test_edge_check_keeps_rigid_triples_and_drops_distorted(rng):
+    from service.pipeline.pose import _edge_consistent
+    t = random_rigid(rng)
+    src = rng.uniform(-1, 1, (30, 3))
+    ref = apply_transform(t, src)
+    idx = np.array([[0, 1, 2], [3, 4, 5]])
+    assert _edge_consistent(src, ref, idx, 0.9).all()
+    ref2 = ref.copy()
+    ref2[4] += 0.8                                                         # one point moved far: sides disagree
+    assert _edge_consistent(src, ref2, idx, 0.9).tolist() == [True, False]
