@@ -99,6 +99,7 @@ def _io_spec(path: Path) -> dict[str, list[dict[str, Any]]]:
 def parity(module: torch.nn.Module, path: Path, make_args: Any, names: tuple[str, ...]) -> float:
     """Max abs torch-vs-ORT difference over PARITY_SIZES; raises if outside tolerance."""
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    module.eval()
     worst = 0.0
     for n, m in PARITY_SIZES:
         args = make_args(n, m)
@@ -121,8 +122,9 @@ def export(model: DiffReg, cfg: DiffRegConfig, out: Path, source: str) -> dict[s
     out.parent.mkdir(parents=True, exist_ok=True)
     stage = Path(tempfile.mkdtemp(prefix=".staging-", dir=out.parent))
     try:
-        graphs = {"backbone": (BackboneGraph(model), BACKBONE_INPUTS, BACKBONE_OUTPUTS, 0),
-                  "denoiser": (DenoiserGraph(model), DENOISER_INPUTS, DENOISER_OUTPUTS, 1)}
+        # eval(): torch.onnx.export restores the wrapper's mode afterwards, which would flip BatchNorm back
+        graphs = {"backbone": (BackboneGraph(model).eval(), BACKBONE_INPUTS, BACKBONE_OUTPUTS, 0),
+                  "denoiser": (DenoiserGraph(model).eval(), DENOISER_INPUTS, DENOISER_OUTPUTS, 1)}
         entries: dict[str, Any] = {}
         for name, (mod, ins, outs, which) in graphs.items():
             path = stage / f"{name}.onnx"

@@ -12,14 +12,31 @@ from torch import nn
 from models.layers import AttentionLayer, GeometricEmbedding
 
 
+class PointBatchNorm(nn.BatchNorm1d):
+    """BatchNorm over every leading axis (points, neighbours): (..., C) -> (..., C). Eval mode (export) uses
+    the running statistics, so a point's feature never depends on the other points of its cloud."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.training:
+            return super().forward(x.reshape(-1, x.shape[-1])).reshape(x.shape)
+        # eval / export: a broadcast affine map, so no traced shape is baked into the graph
+        scale = self.weight / torch.sqrt(self.running_var + self.eps)
+        return (x - self.running_mean) * scale + self.bias
+
+
 class PatchEncoder(nn.Module):
     """PointNet over each superpoint's neighbourhood: patch (N, k, Fp), point (N, Fs) -> (N, d)."""
 
     def __init__(self, patch_dim: int, point_dim: int, hidden: int, dim: int) -> None:
         super().__init__()
-        self.local = nn.Sequential(nn.Linear(patch_dim, hidden), nn.ReLU(), nn.Linear(hidden, 2 * hidden),
-                                   nn.ReLU(), nn.Linear(2 * hidden, 2 * hidden))
-        self.head = nn.Sequential(nn.Linear(4 * hidden + point_dim, dim), nn.ReLU(), nn.Linear(dim, dim))
+        # BatchNorm after each Linear (PointNet): the raw invariant features vary little between points
+        # (std 0.02-0.1), and without it the encoder output was nearly the same for every point at init, so
+        # the matching scores were flat and the descriptors did not train (NCE stuck at log N).
+        self.local = nn.Sequential(nn.Linear(patch_dim, hidden), PointBatchNorm(hidden), nn.ReLU(),
+                                   nn.Linear(hidden, 2 * hidden), PointBatchNorm(2 * hidden), nn.ReLU(),
+                                   nn.Linear(2 * hidden, 2 * hidden))
+        self.head = nn.Sequential(nn.Linear(4 * hidden + point_dim, dim), PointBatchNorm(dim), nn.ReLU(),
+                                  nn.Linear(dim, dim))
 
     def forward(self, patch: torch.Tensor, point: torch.Tensor) -> torch.Tensor:
         h = self.local(patch)                                              # (N, k, 2h)

@@ -138,7 +138,7 @@ def load_model(checkpoint: Path) -> tuple[DiffReg, DiffRegConfig]:
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--name", default="pc2pc")
-    ap.add_argument("--steps", type=int, default=9000)
+    ap.add_argument("--steps", type=int, default=6000)
     ap.add_argument("--scenes", type=int, default=400, help="training scenes (8 fragments each)")
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--val-every", type=int, default=1500)
