@@ -125,10 +125,10 @@ def run_open3d(icp: bool, voxel: float = 0.05) -> Callable[[dict[str, Any]], dic
                                                 reg.TransformationEstimationPointToPlane()).transformation).copy()
         dt = time.perf_counter() - t0
         # inlier ratio of the feature correspondences (mutual nearest FPFH neighbours)
+        # brute force: FPFH sets hold many identical vectors, and scipy's cKDTree overflowed its stack on one
         a, b = np.asarray(fs.data).T, np.asarray(fr.data).T
-        from scipy.spatial import cKDTree
-        _, j = cKDTree(b).query(a, k=1)
-        _, i = cKDTree(a).query(b, k=1)
+        d2 = (a * a).sum(1)[:, None] + (b * b).sum(1)[None, :] - 2.0 * a @ b.T        # (n_s, n_r)
+        j, i = d2.argmin(axis=1), d2.argmin(axis=0)
         mutual = np.where(i[j] == np.arange(len(a)))[0]
         corr = np.stack([mutual, j[mutual]], 1)
         ir = inlier_ratio(np.asarray(s.points), np.asarray(r.points), corr, p["gt"])

@@ -34,7 +34,7 @@ class RegisterResponse(BaseModel):
     fitness: float = Field(..., description="share of source points with a target point within 2 x voxel_size")
     inlier_rmse: float = Field(..., description="RMSE (m) over those points")
     inlier_ratio: float = Field(..., description="share of correspondences that are RANSAC inliers")
-    correspondences: list[list[float]] = Field(..., description="[source index, target index, confidence]; "
+    correspondences: list[tuple[int, int, float]] = Field(..., description="[source index, target index, confidence]; "
                                                "indices into the uploaded clouds (nearest point to each superpoint)")
     num_correspondences: int
     num_superpoints: dict[str, int]

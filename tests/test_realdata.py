@@ -18,7 +18,7 @@ pytestmark = pytest.mark.realdata
 
 # The committed model 0.1.0 does not meet this yet (see README "Status" and issue 2): the checks stay in the
 # run, visible as XFAIL, and turn into XPASS the day a better model is committed (strict=False).
-NOT_YET = pytest.mark.xfail(reason="model 0.1.0 does not register real 3DMatch pairs yet (README: Status)",
+NOT_YET = pytest.mark.xfail(reason="model 0.1.0 does not register real pairs reliably in every frame yet (README: Status)",
                             strict=False)
 
 
@@ -65,8 +65,9 @@ def test_real_pair_far_from_origin(pipe, pair):
     off = np.array([500000.0, 4000000.0, 100.0])
     a = pipe.register(src, ref).transformation
     b = pipe.register(src + off, ref + off).transformation
-    sh = np.eye(4)
-    sh[:3, 3] = off
-    want = sh @ a @ np.linalg.inv(sh)
-    assert rotation_error_deg(b[:3, :3], want[:3, :3]) < 0.01
-    assert np.linalg.norm(b[:3, 3] - want[:3, 3]) < 1e-3
+    assert rotation_error_deg(b[:3, :3], a[:3, :3]) < 0.01
+    # compare what users see, the moved points: a 1e-9 rad rotation difference (ICP tolerance) already shifts
+    # the translation *column* by mm at a 4e6 m lever arm, yet moves no point of the cloud by more than nm
+    moved_big = apply_transform(b, src + off)
+    moved = apply_transform(a, src) + off
+    assert np.abs(moved_big - moved).max() < 1e-3

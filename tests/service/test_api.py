@@ -54,6 +54,7 @@ def test_register_multipart(client, clouds):
     assert body["num_steps"] == 3 and body["seed"] == 2 and len(body["step_transformations"]) == 3
     assert body["model"]["name"] == "diffreg-pc2pc-tiny" and body["request_id"] == r.headers["x-request-id"]
     assert 0.0 <= body["fitness"] <= 1.0 and body["num_correspondences"] == len(body["correspondences"])
+    assert all(isinstance(c[0], int) and isinstance(c[1], int) for c in body["correspondences"])
     assert {"preprocess", "backbone", "denoise", "pose", "total"} <= set(body["timings_ms"])
 
 
