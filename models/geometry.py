@@ -36,17 +36,6 @@ def quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:
     ])
 
 
-def weighted_procrustes(src: torch.Tensor, ref: torch.Tensor, w: torch.Tensor,
-                        num_squarings: int = 12) -> tuple[torch.Tensor, torch.Tensor]:
-    """Rigid (R, t) minimising sum w |R src + t - ref|^2: src, ref (K, 3), w (K,) -> R (3, 3), t (3,)."""
-    w = w / (w.sum() + 1e-4)
-    mu_s = (w[:, None] * src).sum(0)
-    mu_r = (w[:, None] * ref).sum(0)
-    xs, yr = src - mu_s, ref - mu_r
-    r = rotation_from_correlation((w[:, None] * xs).transpose(0, 1) @ yr, num_squarings)
-    return r, mu_r - r @ mu_s
-
-
 def rotation_from_correlation(s: torch.Tensor, num_squarings: int = 12) -> torch.Tensor:
     """Rotation maximising tr(R^T S) for S = sum w (x - mu_x)(y - mu_y)^T (Horn): (3, 3) -> (3, 3)."""
     a = horn_matrix(s)
