@@ -17,7 +17,7 @@ from scipy.spatial import cKDTree
 from service.errors import BadInput
 from service.pipeline.ddim import DdimSchedule
 from service.pipeline.manifest import ModelManifest
-from service.pipeline.pose import (apply_transform, extract_correspondences, fitness_rmse, icp_point_to_point,
+from service.pipeline.pose import (extract_correspondences, fitness_rmse, icp_point_to_point, make_transform,
                                    ransac_rigid)
 from service.pipeline.preprocess import CloudInputs, prepare_cloud
 from service.pipeline.sampler import sample
@@ -54,12 +54,6 @@ class _Timer:
 
     def __exit__(self, *exc: object) -> None:
         self.ms[self._name] = round((time.perf_counter() - self._t0) * 1000.0, 2)
-
-
-def _translation(c: NDArray[np.float64]) -> NDArray[np.float64]:
-    t = np.eye(4)
-    t[:3, 3] = c
-    return t
 
 
 def backbone_feed(src: CloudInputs, ref: CloudInputs) -> dict[str, NDArray[np.float32]]:
@@ -132,18 +126,19 @@ class RegistrationPipeline:
             rr = ransac_rigid(s_pts, r_pts, corr[:, 2], float(pose_cfg["inlier_threshold"]),
                               int(pose_cfg["ransac_iterations"]), np.random.default_rng(seed))
             transform_c = rr.transform_src_to_ref
-        ref_tree, src_tree = cKDTree(ref.points_f), cKDTree(src.points_f)
+        src_f, ref_f = src.points_f.astype(np.float64), ref.points_f.astype(np.float64)
+        ref_tree, src_tree = cKDTree(ref_f), cKDTree(src_f)
         if refine:
             with timer("refine"):
-                transform_c = icp_point_to_point(src.points_f.astype(np.float64), ref_tree,
-                                                 ref.points_f.astype(np.float64), transform_c,
+                transform_c = icp_point_to_point(src_f, ref_tree, ref_f, transform_c,
                                                  float(pose_cfg["icp_max_distance"]), int(pose_cfg["icp_iterations"]))
         with timer("evaluate"):
             vs = float(voxel_size or cfg["preprocess"]["voxel_size"])
-            fitness, rmse = fitness_rmse(src.points_f.astype(np.float64), ref_tree, transform_c, 2.0 * vs)
+            fitness, rmse = fitness_rmse(src_f, ref_tree, transform_c, 2.0 * vs)
             src_idx = _input_index(src, corr[:, 0], src_tree)
             ref_idx = _input_index(ref, corr[:, 1], ref_tree)
-        uncentre = lambda t: _translation(c_ref) @ t @ _translation(-c_src)  # noqa: E731
+        eye = np.eye(3)
+        uncentre = lambda t: make_transform(eye, c_ref) @ t @ make_transform(eye, -c_src)  # noqa: E731
         timer.ms["total"] = round(sum(timer.ms.values()), 2)
         return RegistrationResult(
             transformation=uncentre(transform_c),
