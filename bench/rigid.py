@@ -5,8 +5,8 @@
 
 Pairs:
   * real: the five 3DMatch pairs in ../shared/data/real/3dmatch_redkitchen (read at run time, never copied);
-    the source is also moved by a random rotation and a translation of up to 2 m (seeded), because these
-    pairs start nearly aligned and an identity answer would pass.
+    in the "moved" split each source is also moved by --real-motions random rotations and translations of up
+    to 2 m (seeded), because these pairs start nearly aligned and an identity answer would pass.
   * synthetic: held-out scenes (models.data.synthetic.TEST_SEEDS, never trained on), split by overlap
     (10-30 % and > 30 %); the source is in a random SO(3) frame plus up to 2 m of translation.
 Metrics: registration recall (RRE < 15 deg and RTE < 0.3 m), median RRE / RTE over all pairs and over the
@@ -28,7 +28,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from service.pipeline import RegistrationPipeline  # noqa: E402
+from service.pipeline import DEFAULT_HYPOTHESES, RegistrationPipeline  # noqa: E402
 from service.pipeline.parse import parse_cloud  # noqa: E402
 from service.pipeline.pose import apply_transform, rotation_error_deg  # noqa: E402
 
@@ -46,18 +46,20 @@ def random_motion(rng: np.random.Generator, max_t: float = 2.0) -> np.ndarray:
     return t
 
 
-def real_pairs(rng: np.random.Generator, moved: bool) -> list[dict[str, Any]]:
+def real_pairs(rng: np.random.Generator, motions: int) -> list[dict[str, Any]]:
+    """The real pairs as given (motions=0) or each moved by ``motions`` random motions."""
     meta = json.loads((REAL / "pairs.json").read_text())
     out = []
     for p in meta["pairs"]:
-        src = parse_cloud((REAL / p["source"]).read_bytes(), p["source"])
+        src0 = parse_cloud((REAL / p["source"]).read_bytes(), p["source"])
         ref = parse_cloud((REAL / p["target"]).read_bytes(), p["target"])
-        gt = np.asarray(p["T_source_to_target"], dtype=np.float64)
-        name = p["name"]
-        if moved:
-            m = random_motion(rng)
-            src, gt, name = apply_transform(m, src), gt @ np.linalg.inv(m), name + "+moved"
-        out.append({"name": name, "src": src, "ref": ref, "gt": gt, "overlap": p["overlap_gt_overlap_log"]})
+        gt0 = np.asarray(p["T_source_to_target"], dtype=np.float64)
+        for k in range(max(1, motions)):
+            src, gt, name = src0, gt0, p["name"]
+            if motions:
+                m = random_motion(rng)
+                src, gt, name = apply_transform(m, src0), gt0 @ np.linalg.inv(m), f"{name}+moved{k}"
+            out.append({"name": name, "src": src, "ref": ref, "gt": gt, "overlap": p["overlap_gt_overlap_log"]})
     return out
 
 
@@ -89,10 +91,11 @@ def inlier_ratio(src: np.ndarray, ref: np.ndarray, corr: np.ndarray, gt: np.ndar
     return float((np.linalg.norm(s - ref[corr[:, 1].astype(int)], axis=1) < INLIER_DIST).mean())
 
 
-def run_diffreg(pipe: RegistrationPipeline, num_steps: int | None) -> Callable[[dict[str, Any]], dict[str, Any]]:
+def run_diffreg(pipe: RegistrationPipeline, num_steps: int | None, num_hypotheses: int
+                ) -> Callable[[dict[str, Any]], dict[str, Any]]:
     def run(p: dict[str, Any]) -> dict[str, Any]:
         t0 = time.perf_counter()
-        r = pipe.register(p["src"], p["ref"], num_steps=num_steps, seed=0)
+        r = pipe.register(p["src"], p["ref"], num_steps=num_steps, seed=0, num_hypotheses=num_hypotheses)
         dt = time.perf_counter() - t0
         return {"T": r.transformation, "time_s": dt, "ir": inlier_ratio(p["src"], p["ref"], r.correspondences, p["gt"])}
     return run
@@ -154,12 +157,16 @@ def main() -> None:
     ap.add_argument("--model-dir", type=Path, default=ROOT / "artifacts" / "diffreg-pc2pc-0.1.0")
     ap.add_argument("--pairs-per-split", type=int, default=100)
     ap.add_argument("--num-steps", type=int, default=None, help="DDIM steps (default: the model's)")
+    ap.add_argument("--hypotheses", type=int, default=DEFAULT_HYPOTHESES, help="K DDIM chains per pair")
+    ap.add_argument("--real-motions", type=int, default=10, help="random motions per real pair (moved split)")
+    ap.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads")
     ap.add_argument("--no-open3d", action="store_true")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "rigid.json")
     args = ap.parse_args()
 
-    pipe = RegistrationPipeline.load(args.model_dir, threads=2)
-    methods: dict[str, Callable[[dict[str, Any]], dict[str, Any]]] = {"diffreg": run_diffreg(pipe, args.num_steps)}
+    pipe = RegistrationPipeline.load(args.model_dir, threads=args.threads)
+    methods: dict[str, Callable[[dict[str, Any]], dict[str, Any]]] = {
+        "diffreg": run_diffreg(pipe, args.num_steps, args.hypotheses)}
     if not args.no_open3d:
         methods["open3d_fpfh_ransac"] = run_open3d(icp=False)
         methods["open3d_fpfh_ransac_icp"] = run_open3d(icp=True)
@@ -167,8 +174,8 @@ def main() -> None:
     rng = np.random.default_rng(2026)
     splits: dict[str, list[dict[str, Any]]] = {}
     if (REAL / "pairs.json").exists():
-        splits["real_3dmatch"] = real_pairs(rng, moved=False)
-        splits["real_3dmatch_moved"] = real_pairs(rng, moved=True)
+        splits["real_3dmatch"] = real_pairs(rng, motions=0)
+        splits["real_3dmatch_moved"] = real_pairs(rng, motions=args.real_motions)
     else:
         print(f"note: {REAL} not found; real pairs skipped")
     splits["synthetic_overlap_10_30"] = synthetic_pairs(args.pairs_per_split, 0.1, 0.3, rng)
@@ -196,6 +203,7 @@ def main() -> None:
         print(split, json.dumps(results["splits"][split], indent=1))
     results["meta"] = {"model": pipe.info()["model_name"], "version": pipe.info()["version"],
                        "num_steps": args.num_steps or pipe.info()["default_num_steps"],
+                       "num_hypotheses": args.hypotheses, "ort_threads": args.threads,
                        "machine": f"{platform.machine()}, {__import__('os').cpu_count()} cpus", "python": platform.python_version(),
                        "command": "python bench/rigid.py " + " ".join(sys.argv[1:]),
                        "criteria": f"RRE < {RRE_MAX} deg and RTE < {RTE_MAX} m; inlier at {INLIER_DIST} m"}

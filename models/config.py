@@ -79,7 +79,7 @@ class PoseConfig:
 @dataclass(frozen=True)
 class DiffRegConfig:
     model_name: str = "diffreg-pc2pc"
-    version: str = "0.1.0"
+    version: str = "0.2.0"
     variant: Literal["pc2pc"] = "pc2pc"
     preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
     backbone: BackboneConfig = field(default_factory=BackboneConfig)

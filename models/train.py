@@ -145,6 +145,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--val-steps", type=int, default=10, help="DDIM steps in validation")
     ap.add_argument("--ckpt-every", type=int, default=250)
     ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--init", type=Path, default=None,
+                    help="warm start: model weights from this checkpoint (fresh optimiser and LR schedule)")
+    ap.add_argument("--warmup", type=int, default=300, help="linear LR warm-up steps")
     ap.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: cores / world size)")
     ap.add_argument("--cache", type=Path, default=ROOT / "cache")
     ap.add_argument("--out", type=Path, default=ROOT / "models" / "checkpoints", help="final checkpoint folder")
@@ -180,6 +183,8 @@ def main(argv: list[str] | None = None) -> None:
     opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=1e-4)
     start = 0
     last = run_dir / "last.pt"
+    if args.init is not None and not (args.resume and last.exists()):
+        model.load_state_dict(torch.load(args.init, map_location="cpu", weights_only=False)["model"])
     if args.resume and last.exists():
         ck = torch.load(last, map_location="cpu", weights_only=False)
         model.load_state_dict(ck["model"])
@@ -189,7 +194,7 @@ def main(argv: list[str] | None = None) -> None:
     step_mod: nn.Module = TrainStep(model, ab, cfg.matching.noise_scale)
     if world > 1:
         step_mod = nn.parallel.DistributedDataParallel(step_mod)
-    warmup = 300
+    warmup = args.warmup
 
     def lr_at(s: int) -> float:
         if s < warmup:

@@ -150,6 +150,10 @@ def _response(result: RegistrationResult, pipeline: RegistrationPipeline, reques
         correspondences=[[int(a), int(b), round(float(c), 6)] for a, b, c in result.correspondences],
         num_correspondences=len(result.correspondences), num_superpoints=result.num_superpoints,
         num_steps=result.num_steps, seed=result.seed, voxel_size=result.voxel_size, refined=result.refined,
+        hypotheses=[{"transformation": h.transformation.tolist(), "score": round(h.score, 6),
+                     "inlier_ratio": round(h.inlier_ratio, 6), "num_inliers": h.num_inliers, "chain": h.chain}
+                    for h in result.hypotheses],
+        ambiguity=round(result.ambiguity, 6),
         step_transformations=[t.tolist() for t in result.step_transformations] if return_steps else None,
         timings_ms=result.timings_ms,
         model={"name": pipeline.manifest.model_name, "version": pipeline.manifest.version},
@@ -160,7 +164,7 @@ def _response(result: RegistrationResult, pipeline: RegistrationPipeline, reques
 REGISTER_DOC = """Register two point clouds (rigid).
 
 Send **multipart/form-data** with files `source` and `target` (PLY ascii/binary, PCD, XYZ/TXT/CSV, NPY/NPZ;
-gzip allowed; metres) and optional form fields `num_steps`, `seed`, `voxel_size`, `refine`, `return_steps`;
+gzip allowed; metres) and optional form fields `num_steps`, `seed`, `voxel_size`, `refine`, `num_hypotheses`, `return_steps`;
 or an **application/json** body `{"source": [[x, y, z], ...], "target": [...], ...options}`.
 
 The answer's `transformation` maps source points into the target frame (p_target = R p_source + t)."""
@@ -174,6 +178,7 @@ The answer's `transformation` maps source points into the target frame (p_target
                      "source": {"type": "string", "format": "binary"}, "target": {"type": "string", "format": "binary"},
                      "num_steps": {"type": "integer", "minimum": 1, "maximum": 100}, "seed": {"type": "integer"},
                      "voxel_size": {"type": "number"}, "refine": {"type": "boolean"},
+                     "num_hypotheses": {"type": "integer", "minimum": 1, "maximum": 16},
                      "return_steps": {"type": "boolean"}}}},
                  "application/json": {"schema": RegisterJSON.model_json_schema(ref_template="#/components/schemas/{model}")},
              }}})
@@ -183,13 +188,16 @@ async def register(request: Request) -> JSONResponse:
     src, ref, opts = await _parse_request(request, settings)
     if opts.num_steps is not None and opts.num_steps > settings.max_num_steps:
         raise BadInput(f"num_steps {opts.num_steps} exceeds the limit {settings.max_num_steps}")
+    if opts.num_hypotheses is not None and opts.num_hypotheses > settings.max_hypotheses:
+        raise BadInput(f"num_hypotheses {opts.num_hypotheses} exceeds the limit {settings.max_hypotheses}")
+    k_hyp = opts.num_hypotheses or settings.default_hypotheses
     sem: threading.BoundedSemaphore = request.app.state.slots
     acquired = await run_in_threadpool(sem.acquire, True, 30.0)
     if not acquired:
         raise Busy("all registration slots are busy; retry later")
     try:
         result = await run_in_threadpool(pipeline.register, src, ref, num_steps=opts.num_steps, seed=opts.seed,
-                                         voxel_size=opts.voxel_size, refine=opts.refine)
+                                         voxel_size=opts.voxel_size, refine=opts.refine, num_hypotheses=k_hyp)
     finally:
         sem.release()
     rid = request.state.request_id

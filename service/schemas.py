@@ -16,6 +16,9 @@ class RegisterOptions(BaseModel):
                                      description="m; fine grid for ICP and fitness (the network's grids are fixed)")
     refine: bool = Field(True, description="point-to-point ICP on the fine grid after RANSAC")
     return_steps: bool = Field(False, description="also return the pose read off x_t at every DDIM step")
+    num_hypotheses: int | None = Field(None, ge=1, le=16, description="K independent DDIM chains (seeds (seed, k)); "
+                                       "each gives a pose, the best-supported one is the answer (default: the "
+                                       "server's DIFFREG_DEFAULT_HYPOTHESES, 3)")
 
 
 class RegisterJSON(RegisterOptions):
@@ -26,6 +29,14 @@ class RegisterJSON(RegisterOptions):
 class ModelRef(BaseModel):
     name: str
     version: str
+
+
+class HypothesisModel(BaseModel):
+    transformation: list[list[float]] = Field(..., description="4x4 coarse pose of this chain (before ICP)")
+    score: float = Field(..., description="fitness of that pose on the fine clouds (the ranking key)")
+    inlier_ratio: float
+    num_inliers: int
+    chain: int = Field(..., description="index k of the DDIM chain (its noise is seeded by (seed, k))")
 
 
 class RegisterResponse(BaseModel):
@@ -42,6 +53,10 @@ class RegisterResponse(BaseModel):
     seed: int
     voxel_size: float
     refined: bool
+    hypotheses: list[HypothesisModel] = Field(..., description="one per DDIM chain, best first; "
+                                              "`transformation` is the first one, refined")
+    ambiguity: float = Field(..., ge=0.0, le=1.0, description="share of hypothesis score held by poses that "
+                             "disagree with the answer (> 10 deg or > 0.2 m): 0 = all chains agree")
     step_transformations: list[list[list[float]]] | None = Field(
         None, description="pose read off x_t at each DDIM step (with return_steps=true)")
     timings_ms: dict[str, float]

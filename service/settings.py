@@ -6,6 +6,8 @@ from pathlib import Path
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from service.pipeline import DEFAULT_HYPOTHESES
+
 DEFAULT_MODEL_DIR = Path(__file__).resolve().parents[1] / "artifacts" / "diffreg-pc2pc-0.1.0"
 
 
@@ -19,6 +21,9 @@ class Settings(BaseSettings):
     min_points: int = Field(100, ge=3, description="smallest accepted cloud, points")
     max_concurrency: int = Field(2, ge=1, description="registrations running at once; more wait or get 503")
     max_num_steps: int = Field(100, ge=1)
+    default_hypotheses: int = Field(DEFAULT_HYPOTHESES, ge=1, le=16, description="DDIM chains per request when the request "
+                                    "does not say (num_hypotheses); see README 'Hypotheses and ambiguity'")
+    max_hypotheses: int = Field(8, ge=1, le=16)
     log_level: str = "info"
 
 

@@ -16,12 +16,6 @@ from tests.conftest import TRAINED, random_rigid
 
 pytestmark = pytest.mark.realdata
 
-# The committed model 0.1.0 does not meet this yet (see README "Status" and issue 2): the checks stay in the
-# run, visible as XFAIL, and turn into XPASS the day a better model is committed (strict=False).
-NOT_YET = pytest.mark.xfail(reason="model 0.1.0 does not register real pairs reliably in every frame yet (README: Status)",
-                            strict=False)
-
-
 @pytest.fixture(scope="module")
 def pipe():
     if not (TRAINED / "manifest.json").exists():
@@ -45,14 +39,13 @@ def check(est, gt):
     assert rre < 15 and rte < 0.3, f"RRE {rre:.2f} deg, RTE {rte:.3f} m"
 
 
-@NOT_YET
 def test_real_pair_registers(pipe, pair):
     src, ref, gt = pair
     check(pipe.register(src, ref).transformation, gt)
 
 
-@NOT_YET
-@pytest.mark.parametrize("seed", [11, 12, 13])
+# the service default (3 DDIM chains): one chain alone failed on 2 of 20 motions (seeds 11 and 26 among them)
+@pytest.mark.parametrize("seed", [11, 12, 13, 26])
 def test_real_pair_registers_after_random_motion(pipe, pair, seed):
     src, ref, gt = pair
     m = random_rigid(np.random.default_rng(seed), max_t=2.0)

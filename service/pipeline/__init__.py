@@ -16,6 +16,7 @@ from scipy.spatial import cKDTree
 
 from service.errors import BadInput
 from service.pipeline.ddim import DdimSchedule
+from service.pipeline.hypotheses import Hypothesis, ambiguity, rank
 from service.pipeline.manifest import ModelManifest
 from service.pipeline.pose import (extract_correspondences, fitness_rmse, icp_point_to_point, make_transform,
                                    ransac_rigid)
@@ -23,6 +24,18 @@ from service.pipeline.preprocess import CloudInputs, prepare_cloud
 from service.pipeline.sampler import sample
 
 MIN_SUPERPOINTS = 16
+SCORE_POINTS = 20000          # fine points used to score each hypothesis
+MIN_RANSAC_PER_CHAIN = 5000
+DEFAULT_HYPOTHESES = 3        # K: 18/20 -> 20/20 random motions of the real pair (README)
+
+
+@dataclass(frozen=True)
+class HypothesisOut:
+    transformation: NDArray[np.float64]         # (4, 4) coarse pose (before ICP), original frames
+    score: float                                # fitness of that pose (the ranking key)
+    inlier_ratio: float
+    num_inliers: int
+    chain: int
 
 
 @dataclass
@@ -37,7 +50,9 @@ class RegistrationResult:
     voxel_size: float
     refined: bool
     num_superpoints: dict[str, int]
-    step_transformations: list[NDArray[np.float64]]   # pose g_theta read off x_t at each DDIM step
+    step_transformations: list[NDArray[np.float64]]   # pose g_theta read off x_t at each DDIM step (best chain)
+    hypotheses: list[HypothesisOut]             # ranked, best first; the answer is hypotheses[0] refined
+    ambiguity: float                            # see service.pipeline.hypotheses
     timings_ms: dict[str, float] = field(default_factory=dict)
 
 
@@ -100,9 +115,12 @@ class RegistrationPipeline:
         return ci
 
     def register(self, source: NDArray[np.floating], target: NDArray[np.floating], *, num_steps: int | None = None,
-                 seed: int = 0, voxel_size: float | None = None, refine: bool = True,
+                 seed: int = 0, voxel_size: float | None = None, refine: bool = True, num_hypotheses: int = DEFAULT_HYPOTHESES,
                  on_step: Callable[[int, int], None] | None = None) -> RegistrationResult:
-        """(n, 3), (m, 3) metres, any frames -> RegistrationResult (transform maps source into target)."""
+        """(n, 3), (m, 3) metres, any frames -> RegistrationResult (transform maps source into target).
+
+        ``num_hypotheses`` K > 1 runs K DDIM chains from independent x_T (seeded by (seed, k)), turns each
+        into a pose, ranks them (service.pipeline.hypotheses) and refines the best one."""
         timer = _Timer()
         cfg, pose_cfg = self.config, self.config["pose"]
         src64, ref64 = np.asarray(source, np.float64), np.asarray(target, np.float64)
@@ -110,30 +128,47 @@ class RegistrationPipeline:
         with timer("preprocess"):
             src = self._prepare(src64 - c_src, voxel_size, "source")
             ref = self._prepare(ref64 - c_ref, voxel_size, "target")
+            src_f, ref_f = src.points_f.astype(np.float64), ref.points_f.astype(np.float64)
+            ref_tree, src_tree = cKDTree(ref_f), cKDTree(src_f)
+            score_pts = src_f[::max(1, len(src_f) // SCORE_POINTS)]         # fitness of K hypotheses on <= ~20 k
         with timer("backbone"):
             bb = self.backbone.run(**backbone_feed(src, ref))
         schedule = DdimSchedule.from_manifest(self.manifest.data["schedule"], num_steps)
         feats = {"src_feats": bb["src_feats"], "ref_feats": bb["ref_feats"],
                  "src_points_c": src.points_c, "ref_points_c": ref.points_c}
-        rng = np.random.default_rng(seed)
-        with timer("denoise"):
-            res = sample(self.denoiser, schedule, feats, (len(src.points_c), len(ref.points_c)), rng,
-                         float(cfg["matching"]["noise_scale"]), on_step)
-        with timer("pose"):
+        vs = float(voxel_size or cfg["preprocess"]["voxel_size"])
+        k_hyp = max(1, int(num_hypotheses))
+        iters = max(MIN_RANSAC_PER_CHAIN, int(pose_cfg["ransac_iterations"]) // k_hyp)
+        total_steps = k_hyp * schedule.num_steps
+        hyps: list[Hypothesis] = []
+        timer.ms["denoise"] = timer.ms["pose"] = 0.0
+        for k in range(k_hyp):
+            chain_cb = None if on_step is None else (
+                lambda i, n, k=k: on_step(k * schedule.num_steps + i, total_steps))
+            t0 = time.perf_counter()
+            res = sample(self.denoiser, schedule, feats, (len(src.points_c), len(ref.points_c)),
+                         np.random.default_rng([seed, k]), float(cfg["matching"]["noise_scale"]), chain_cb)
+            t1 = time.perf_counter()
             corr = extract_correspondences(res.x0_pred, float(pose_cfg["min_confidence"]))
             s_pts = src.points_c[corr[:, 0].astype(np.int64)].astype(np.float64)
             r_pts = ref.points_c[corr[:, 1].astype(np.int64)].astype(np.float64)
-            rr = ransac_rigid(s_pts, r_pts, corr[:, 2], float(pose_cfg["inlier_threshold"]),
-                              int(pose_cfg["ransac_iterations"]), np.random.default_rng(seed))
-            transform_c = rr.transform_src_to_ref
-        src_f, ref_f = src.points_f.astype(np.float64), ref.points_f.astype(np.float64)
-        ref_tree, src_tree = cKDTree(ref_f), cKDTree(src_f)
+            rr = ransac_rigid(s_pts, r_pts, corr[:, 2], float(pose_cfg["inlier_threshold"]), iters,
+                              np.random.default_rng([seed, k, 1]))
+            score, _ = fitness_rmse(score_pts, ref_tree, rr.transform_src_to_ref, 2.0 * vs)
+            hyps.append(Hypothesis(rr.transform_src_to_ref, score,
+                                   float(rr.inlier_mask.mean()) if len(corr) else 0.0, int(rr.inlier_mask.sum()),
+                                   k, corr, rr.inlier_mask, res.warps))
+            timer.ms["denoise"] += (t1 - t0) * 1000.0
+            timer.ms["pose"] += (time.perf_counter() - t1) * 1000.0
+        timer.ms["denoise"], timer.ms["pose"] = round(timer.ms["denoise"], 2), round(timer.ms["pose"], 2)
+        ranked = rank(hyps)
+        best = ranked[0]
+        transform_c, corr = best.transform_c, best.correspondences
         if refine:
             with timer("refine"):
                 transform_c = icp_point_to_point(src_f, ref_tree, ref_f, transform_c,
                                                  float(pose_cfg["icp_max_distance"]), int(pose_cfg["icp_iterations"]))
         with timer("evaluate"):
-            vs = float(voxel_size or cfg["preprocess"]["voxel_size"])
             fitness, rmse = fitness_rmse(src_f, ref_tree, transform_c, 2.0 * vs)
             src_idx = _input_index(src, corr[:, 0], src_tree)
             ref_idx = _input_index(ref, corr[:, 1], ref_tree)
@@ -145,10 +180,13 @@ class RegistrationPipeline:
             fitness=fitness, inlier_rmse=rmse,
             correspondences=np.stack([np.asarray(src_idx, np.float64), np.asarray(ref_idx, np.float64), corr[:, 2]], 1)
             if len(corr) else np.zeros((0, 3)),
-            inlier_ratio=float(rr.inlier_mask.mean()) if len(corr) else 0.0,
+            inlier_ratio=best.inlier_ratio,
             num_steps=schedule.num_steps, seed=seed, voxel_size=vs, refined=refine,
             num_superpoints={"source": len(src.points_c), "target": len(ref.points_c)},
-            step_transformations=[uncentre(w.astype(np.float64)) for w in res.warps],
+            step_transformations=[uncentre(w.astype(np.float64)) for w in best.warps],
+            hypotheses=[HypothesisOut(uncentre(h.transform_c), h.score, h.inlier_ratio, h.num_inliers, h.chain)
+                        for h in ranked],
+            ambiguity=ambiguity(ranked),
             timings_ms=timer.ms,
         )
 

@@ -58,6 +58,29 @@ def test_register_multipart(client, clouds):
     assert {"preprocess", "backbone", "denoise", "pose", "total"} <= set(body["timings_ms"])
 
 
+def test_register_returns_ranked_hypotheses(client, clouds):
+    src, ref = clouds
+    body = client.post("/register", json={"source": src.tolist(), "target": ref.tolist(), "num_hypotheses": 4,
+                                          "num_steps": 2}).json()
+    hs = body["hypotheses"]
+    assert [h["chain"] for h in hs] != [] and sorted(h["chain"] for h in hs) == [0, 1, 2, 3]
+    assert all(a["score"] >= b["score"] for a, b in zip(hs, hs[1:]))
+    assert 0.0 <= body["ambiguity"] <= 1.0
+    # the answer is the best hypothesis, refined: without ICP they are the same matrix
+    raw = client.post("/register", json={"source": src.tolist(), "target": ref.tolist(), "num_hypotheses": 4,
+                                         "num_steps": 2, "refine": False}).json()
+    np.testing.assert_allclose(raw["transformation"], raw["hypotheses"][0]["transformation"], atol=1e-9)
+    one = client.post("/register", json={"source": src.tolist(), "target": ref.tolist(), "num_hypotheses": 1}).json()
+    assert len(one["hypotheses"]) == 1 and one["ambiguity"] == 0.0
+
+
+def test_register_hypotheses_over_server_limit_is_422(client, clouds):
+    src, ref = clouds
+    body = is_problem(client.post("/register", json={"source": src.tolist(), "target": ref.tolist(),
+                                                     "num_hypotheses": 12}), 422)
+    assert "num_hypotheses 12 exceeds" in body["detail"]
+
+
 def test_register_json_equals_multipart(client, clouds):
     src, ref = clouds
     src32, ref32 = src.astype(np.float32).astype(np.float64), ref.astype(np.float32).astype(np.float64)
@@ -116,6 +139,8 @@ def test_register_tiny_extent_is_422(client):
     (json.dumps({"source": [[0, 0, 0]] * 20, "target": [[0, 0, 0]] * 20, "bogus": 1}).encode(), "unknown field"),
     (json.dumps({"source": "abc", "target": [[0, 0, 0]] * 20}).encode(), "source"),
     (json.dumps({"source": [[0, 0, 0]] * 20, "target": [[0, 0, 0]] * 20, "seed": -1}).encode(), "seed"),
+    (json.dumps({"source": [[0, 0, 0]] * 20, "target": [[0, 0, 0]] * 20, "num_hypotheses": 0}).encode(), "num_hypotheses"),
+    (json.dumps({"source": [[0, 0, 0]] * 20, "target": [[0, 0, 0]] * 20, "num_hypotheses": 99}).encode(), "num_hypotheses"),
 ])
 def test_register_bad_json_is_422(client, payload, needle):
     body = is_problem(client.post("/register", content=payload, headers={"content-type": "application/json"}), 422)
