@@ -4,7 +4,6 @@ from __future__ import annotations
 import json
 import logging
 import re
-import threading
 import time
 import uuid
 from contextlib import asynccontextmanager
@@ -15,7 +14,11 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from service import __version__
 from service.errors import DiffRegError
+from service.execution import Executor
+from service.jobs import JobStore
+from service.metrics import Metrics
 from service.pipeline import RegistrationPipeline
 from service.routes import router
 from service.settings import Settings, get_settings
@@ -65,14 +68,21 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         log.info(f"model {app.state.pipeline.manifest.model_name} {app.state.pipeline.manifest.version} "
                  f"loaded from {settings.model_dir}")
         yield
+        # uvicorn has stopped accepting and drained in-flight requests (timeout_graceful_shutdown); async jobs
+        # that are still queued or running are cancelled at their next step, then the workers are joined
+        app.state.jobs.cancel_all()
+        app.state.executor.shutdown()
         app.state.pipeline = None
 
-    app = FastAPI(title="diffreg", version="0.1.0", lifespan=lifespan,
+    app = FastAPI(title="diffreg", version=__version__, lifespan=lifespan,
                   description="Point cloud registration by diffusion in doubly stochastic matrix space (Diff-Reg), "
                               "served with onnxruntime on CPU.")
     app.state.settings = settings
     app.state.pipeline = None
-    app.state.slots = threading.BoundedSemaphore(settings.max_concurrency)
+    app.state.metrics = metrics = Metrics()
+    app.state.executor = Executor(settings.max_concurrency, settings.max_queue, settings.queue_timeout_s,
+                                  on_change=metrics.executor_changed)
+    app.state.jobs = JobStore(settings.job_ttl_s, settings.max_jobs)
     app.include_router(router)
 
     @app.middleware("http")
@@ -82,6 +92,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         t0 = time.perf_counter()
         response = await call_next(request)
         response.headers["X-Request-ID"] = request.state.request_id
+        route = request.scope.get("route")
+        name = getattr(route, "path", "unmatched")
+        metrics.requests.labels(name, str(response.status_code)).inc()
+        metrics.latency.labels(name).observe(time.perf_counter() - t0)
         log.info("request", extra={"request_id": request.state.request_id, "method": request.method,
                                    "path": request.url.path, "status": response.status_code,
                                    "duration_ms": round((time.perf_counter() - t0) * 1000, 2)})
@@ -90,11 +104,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @app.exception_handler(DiffRegError)
     async def domain_error(request: Request, exc: DiffRegError) -> JSONResponse:
         headers = {"Retry-After": "1"} if exc.status in (429, 503) else None
+        metrics.errors.labels(exc.type_).inc()
         return problem(request, exc.status, exc.type_, exc.title, exc.detail, headers)
 
     @app.exception_handler(RequestValidationError)
     async def validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
         detail = "; ".join(f"{'.'.join(str(x) for x in e['loc'])}: {e['msg']}" for e in exc.errors())
+        metrics.errors.labels("invalid-input").inc()
         return problem(request, 422, "invalid-input", "Invalid input", detail)
 
     @app.exception_handler(StarletteHTTPException)
@@ -104,6 +120,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @app.exception_handler(Exception)
     async def unexpected(request: Request, exc: Exception) -> JSONResponse:
         log.exception("unhandled error", extra={"request_id": getattr(request.state, "request_id", "")})
+        metrics.errors.labels("internal").inc()
         return problem(request, 500, "internal", "Internal error", "unexpected server error; see logs with request_id")
 
     return app

@@ -1,32 +1,31 @@
-"""HTTP routes: /healthz /readyz /models /register. Wiring only; the work is in service.pipeline."""
+"""HTTP routes: /healthz /readyz /models /metrics /register /jobs. Wiring only; the work is in service.pipeline,
+admission and cancellation in service.execution."""
 from __future__ import annotations
 
+import asyncio
 import json
 import logging
-import threading
-from typing import Any
+import time
+from typing import Any, Callable
 
 import numpy as np
 from fastapi import APIRouter, Request
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import UploadFile
 
 from service.errors import BadInput, DiffRegError, TooLarge
+from service.execution import Busy, Cancelled, CancelToken, Executor
+from service.jobs import JobStore
+from service.metrics import Metrics
 from service.pipeline import RegistrationPipeline, RegistrationResult
 from service.pipeline.parse import parse_cloud, parse_points_json
-from service.schemas import Problem, RegisterJSON, RegisterOptions, RegisterResponse
+from service.schemas import Problem, RegisterJSON, RegisterOptions, RegisterResponse, register_response
 from service.settings import Settings
 
 log = logging.getLogger("diffreg")
 router = APIRouter()
-
-
-class Busy(DiffRegError):
-    status = 503
-    type_ = "overloaded"
-    title = "Service overloaded"
 
 
 def _pipeline(request: Request) -> RegistrationPipeline:
@@ -142,25 +141,6 @@ def _validation_detail(e: ValidationError) -> str:
     return "; ".join(parts)
 
 
-def _response(result: RegistrationResult, pipeline: RegistrationPipeline, request_id: str,
-              return_steps: bool) -> dict[str, Any]:
-    return RegisterResponse(
-        transformation=result.transformation.tolist(), fitness=result.fitness, inlier_rmse=result.inlier_rmse,
-        inlier_ratio=result.inlier_ratio,
-        correspondences=[[int(a), int(b), round(float(c), 6)] for a, b, c in result.correspondences],
-        num_correspondences=len(result.correspondences), num_superpoints=result.num_superpoints,
-        num_steps=result.num_steps, seed=result.seed, voxel_size=result.voxel_size, refined=result.refined,
-        hypotheses=[{"transformation": h.transformation.tolist(), "score": round(h.score, 6),
-                     "inlier_ratio": round(h.inlier_ratio, 6), "num_inliers": h.num_inliers, "chain": h.chain}
-                    for h in result.hypotheses],
-        ambiguity=round(result.ambiguity, 6),
-        step_transformations=[t.tolist() for t in result.step_transformations] if return_steps else None,
-        timings_ms=result.timings_ms,
-        model={"name": pipeline.manifest.model_name, "version": pipeline.manifest.version},
-        request_id=request_id,
-    ).model_dump(exclude_none=True)
-
-
 REGISTER_DOC = """Register two point clouds (rigid).
 
 Send **multipart/form-data** with files `source` and `target` (PLY ascii/binary, PCD, XYZ/TXT/CSV, NPY/NPZ;
@@ -170,19 +150,33 @@ or an **application/json** body `{"source": [[x, y, z], ...], "target": [...], .
 The answer's `transformation` maps source points into the target frame (p_target = R p_source + t)."""
 
 
-@router.post("/register", summary="Register two point clouds", description=REGISTER_DOC,
-             response_model=RegisterResponse, response_model_exclude_none=True,
-             responses={413: {"model": Problem}, 422: {"model": Problem}, 503: {"model": Problem}},
-             openapi_extra={"requestBody": {"required": True, "content": {
-                 "multipart/form-data": {"schema": {"type": "object", "required": ["source", "target"], "properties": {
-                     "source": {"type": "string", "format": "binary"}, "target": {"type": "string", "format": "binary"},
-                     "num_steps": {"type": "integer", "minimum": 1, "maximum": 100}, "seed": {"type": "integer"},
-                     "voxel_size": {"type": "number"}, "refine": {"type": "boolean"},
-                     "num_hypotheses": {"type": "integer", "minimum": 1, "maximum": 16},
-                     "return_steps": {"type": "boolean"}}}},
-                 "application/json": {"schema": RegisterJSON.model_json_schema(ref_template="#/components/schemas/{model}")},
-             }}})
-async def register(request: Request) -> JSONResponse:
+_REGISTER_RESPONSES: dict[int | str, dict[str, Any]] = {
+    413: {"model": Problem}, 422: {"model": Problem}, 429: {"model": Problem, "description": "queue full (Retry-After)"},
+    503: {"model": Problem, "description": "no worker free in time, or not ready (Retry-After)"},
+    504: {"model": Problem, "description": "deadline (timeout_ms) passed; the work was stopped"}}
+_REGISTER_BODY = {"requestBody": {"required": True, "content": {
+    "multipart/form-data": {"schema": {"type": "object", "required": ["source", "target"], "properties": {
+        "source": {"type": "string", "format": "binary"}, "target": {"type": "string", "format": "binary"},
+        "num_steps": {"type": "integer", "minimum": 1, "maximum": 100}, "seed": {"type": "integer"},
+        "voxel_size": {"type": "number"}, "refine": {"type": "boolean"},
+        "num_hypotheses": {"type": "integer", "minimum": 1, "maximum": 16},
+        "timeout_ms": {"type": "integer", "minimum": 100},
+        "return_steps": {"type": "boolean"}}}},
+    "application/json": {"schema": RegisterJSON.model_json_schema(ref_template="#/components/schemas/{model}"),
+                         "example": {"source": [[0.0, 0.0, 0.0], [0.1, 0.0, 0.0], ["..."]],
+                                     "target": [[0.0, 0.0, 0.0], ["..."]], "num_hypotheses": 3}},
+}}}
+
+
+def _model_ref(pipeline: RegistrationPipeline) -> dict[str, str]:
+    return {"name": pipeline.manifest.model_name, "version": pipeline.manifest.version}
+
+
+Call = Callable[[CancelToken], RegistrationResult]
+
+
+async def _prepare_call(request: Request) -> tuple[RegistrationPipeline, Call, RegisterOptions, float]:
+    """Parse and check the request: -> (pipeline, call(token), options, timeout in seconds)."""
     settings: Settings = request.app.state.settings
     pipeline = _pipeline(request)
     src, ref, opts = await _parse_request(request, settings)
@@ -191,16 +185,84 @@ async def register(request: Request) -> JSONResponse:
     if opts.num_hypotheses is not None and opts.num_hypotheses > settings.max_hypotheses:
         raise BadInput(f"num_hypotheses {opts.num_hypotheses} exceeds the limit {settings.max_hypotheses}")
     k_hyp = opts.num_hypotheses or settings.default_hypotheses
-    sem: threading.BoundedSemaphore = request.app.state.slots
-    acquired = await run_in_threadpool(sem.acquire, True, 30.0)
-    if not acquired:
-        raise Busy("all registration slots are busy; retry later")
-    try:
-        result = await run_in_threadpool(pipeline.register, src, ref, num_steps=opts.num_steps, seed=opts.seed,
-                                         voxel_size=opts.voxel_size, refine=opts.refine, num_hypotheses=k_hyp)
-    finally:
-        sem.release()
+    timeout_s = opts.timeout_ms / 1000.0 if opts.timeout_ms else settings.request_timeout_s
+
+    def call(token: CancelToken) -> RegistrationResult:
+        return pipeline.register(src, ref, num_steps=opts.num_steps, seed=opts.seed, voxel_size=opts.voxel_size,
+                                 refine=opts.refine, num_hypotheses=k_hyp, progress=token.check)
+    return pipeline, call, opts, timeout_s
+
+
+def _record(request: Request, result: RegistrationResult) -> None:
+    m: Metrics = request.app.state.metrics
+    m.observe_stages(result.timings_ms)
+    m.ambiguity.observe(result.ambiguity)
+
+
+@router.post("/register", summary="Register two point clouds", description=REGISTER_DOC,
+             response_model=RegisterResponse, response_model_exclude_none=True, responses=_REGISTER_RESPONSES,
+             openapi_extra=_REGISTER_BODY)
+async def register(request: Request) -> JSONResponse:
+    pipeline, call, opts, timeout_s = await _prepare_call(request)
+    token = CancelToken(deadline=time.monotonic() + timeout_s)
+    ex: Executor = request.app.state.executor
+    ex.admit()
+    result = await ex.run(lambda: call(token), token, watch=request.is_disconnected)
     rid = request.state.request_id
+    _record(request, result)
     log.info("registered", extra={"request_id": rid, "timings_ms": result.timings_ms,
                                   "num_superpoints": result.num_superpoints})
-    return JSONResponse(_response(result, pipeline, rid, opts.return_steps))
+    return JSONResponse(register_response(result, _model_ref(pipeline), rid, opts.return_steps))
+
+
+@router.post("/jobs", status_code=202, summary="Start an async registration (same body as /register)",
+             responses={202: {"description": "accepted; poll the Location"}, **_REGISTER_RESPONSES},
+             openapi_extra=_REGISTER_BODY)
+async def create_job(request: Request) -> JSONResponse:
+    pipeline, call, opts, _ = await _prepare_call(request)   # jobs have no deadline; DELETE cancels them
+    store: JobStore = request.app.state.jobs
+    ex: Executor = request.app.state.executor
+    job = store.create()
+    rid = request.state.request_id
+
+    async def work() -> None:
+        try:
+            ex.admit(bounded=False)
+            job.status = "running"
+            result = await ex.run(lambda: call(job.token), job.token, wait_forever=True)
+            _record(request, result)
+            job.result, job.status = register_response(result, _model_ref(pipeline), rid, opts.return_steps), "succeeded"
+        except DiffRegError as e:
+            job.status = "cancelled" if isinstance(e, Cancelled) else "failed"
+            job.error = {"type": f"https://diffreg.dev/problems/{e.type_}", "title": e.title, "status": e.status,
+                         "detail": e.detail, "request_id": rid}
+        except Exception:                         # noqa: BLE001 - a job must end in a state, never vanish
+            log.exception("job failed", extra={"request_id": rid})
+            job.status = "failed"
+            job.error = {"type": "https://diffreg.dev/problems/internal", "title": "Internal error", "status": 500,
+                         "detail": "unexpected error; see logs with request_id", "request_id": rid}
+        finally:
+            job.finished = time.time()
+
+    job.task = asyncio.get_running_loop().create_task(work())
+    return JSONResponse(job.view(), status_code=202, headers={"Location": f"/jobs/{job.id}"})
+
+
+@router.get("/jobs/{job_id}", summary="Status, progress and result of an async job",
+            responses={404: {"model": Problem}})
+def get_job(job_id: str, request: Request) -> dict[str, Any]:
+    return request.app.state.jobs.get(job_id).view()
+
+
+@router.delete("/jobs/{job_id}", summary="Cancel (if running) and forget a job", responses={404: {"model": Problem}})
+def delete_job(job_id: str, request: Request) -> dict[str, Any]:
+    job = request.app.state.jobs.delete(job_id)
+    return {"id": job.id, "status": job.status if job.finished is not None else "cancelled", "deleted": True}
+
+
+@router.get("/metrics", summary="Prometheus metrics", response_class=Response)
+def metrics(request: Request) -> Response:
+    m: Metrics = request.app.state.metrics
+    for status, n in request.app.state.jobs.counts().items():
+        m.jobs.labels(status).set(n)
+    return Response(m.render(), media_type=m.content_type)

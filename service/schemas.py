@@ -1,7 +1,12 @@
 """Request and response models (the OpenAPI document is generated from these)."""
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, Any
+
 from pydantic import BaseModel, ConfigDict, Field
+
+if TYPE_CHECKING:
+    from service.pipeline import RegistrationResult
 
 EXAMPLE_T = [[1.0, 0.0, 0.0, 0.1], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
 
@@ -16,6 +21,8 @@ class RegisterOptions(BaseModel):
                                      description="m; fine grid for ICP and fitness (the network's grids are fixed)")
     refine: bool = Field(True, description="point-to-point ICP on the fine grid after RANSAC")
     return_steps: bool = Field(False, description="also return the pose read off x_t at every DDIM step")
+    timeout_ms: int | None = Field(None, ge=100, le=3_600_000, description="deadline for this request; past it the "
+                                   "work stops and the answer is 504 (default: DIFFREG_REQUEST_TIMEOUT_S)")
     num_hypotheses: int | None = Field(None, ge=1, le=16, description="K independent DDIM chains (seeds (seed, k)); "
                                        "each gives a pose, the best-supported one is the answer (default: the "
                                        "server's DIFFREG_DEFAULT_HYPOTHESES, 3)")
@@ -73,3 +80,23 @@ class Problem(BaseModel):
     detail: str
     request_id: str
     instance: str | None = None
+
+
+def register_response(result: "RegistrationResult", model: dict[str, str], request_id: str,
+                      return_steps: bool) -> dict[str, Any]:
+    """The JSON answer of /register, /jobs results and the CLI (one shape everywhere)."""
+    return RegisterResponse(
+        transformation=result.transformation.tolist(), fitness=result.fitness, inlier_rmse=result.inlier_rmse,
+        inlier_ratio=result.inlier_ratio,
+        correspondences=[[int(a), int(b), round(float(c), 6)] for a, b, c in result.correspondences],
+        num_correspondences=len(result.correspondences), num_superpoints=result.num_superpoints,
+        num_steps=result.num_steps, seed=result.seed, voxel_size=result.voxel_size, refined=result.refined,
+        hypotheses=[{"transformation": h.transformation.tolist(), "score": round(h.score, 6),
+                     "inlier_ratio": round(h.inlier_ratio, 6), "num_inliers": h.num_inliers, "chain": h.chain}
+                    for h in result.hypotheses],
+        ambiguity=round(result.ambiguity, 6),
+        step_transformations=[t.tolist() for t in result.step_transformations] if return_steps else None,
+        timings_ms=result.timings_ms,
+        model=model,
+        request_id=request_id,
+    ).model_dump(exclude_none=True)

@@ -19,7 +19,13 @@ class Settings(BaseSettings):
     max_upload_mb: float = Field(200.0, gt=0, description="largest accepted request body")
     max_points: int = Field(5_000_000, ge=10, description="largest accepted cloud, points")
     min_points: int = Field(100, ge=3, description="smallest accepted cloud, points")
-    max_concurrency: int = Field(2, ge=1, description="registrations running at once; more wait or get 503")
+    max_concurrency: int = Field(1, ge=1, description="registrations running at once (worker threads); with "
+                                 "ort_threads each, keep max_concurrency x ort_threads <= cores")
+    max_queue: int = Field(4, ge=0, description="admitted requests waiting for a worker; beyond that: 429")
+    queue_timeout_s: float = Field(30.0, gt=0, description="longest wait for a worker before 503")
+    request_timeout_s: float = Field(120.0, gt=0, description="default deadline of a /register request (504)")
+    job_ttl_s: float = Field(600.0, gt=0, description="how long finished async jobs are kept")
+    max_jobs: int = Field(64, ge=1, description="async jobs held at once (queued, running and finished)")
     max_num_steps: int = Field(100, ge=1)
     default_hypotheses: int = Field(DEFAULT_HYPOTHESES, ge=1, le=16, description="DDIM chains per request when the request "
                                     "does not say (num_hypotheses); see README 'Hypotheses and ambiguity'")

@@ -24,6 +24,7 @@ from service.pipeline.preprocess import CloudInputs, prepare_cloud
 from service.pipeline.sampler import sample
 
 MIN_SUPERPOINTS = 16
+Progress = Callable[[str, int, int], None]   # (stage, done, total); may raise to abort
 SCORE_POINTS = 20000          # fine points used to score each hypothesis
 MIN_RANSAC_PER_CHAIN = 5000
 DEFAULT_HYPOTHESES = 3        # K: 18/20 -> 20/20 random motions of the real pair (README)
@@ -116,12 +117,16 @@ class RegistrationPipeline:
 
     def register(self, source: NDArray[np.floating], target: NDArray[np.floating], *, num_steps: int | None = None,
                  seed: int = 0, voxel_size: float | None = None, refine: bool = True, num_hypotheses: int = DEFAULT_HYPOTHESES,
-                 on_step: Callable[[int, int], None] | None = None) -> RegistrationResult:
+                 progress: Progress | None = None) -> RegistrationResult:
         """(n, 3), (m, 3) metres, any frames -> RegistrationResult (transform maps source into target).
 
         ``num_hypotheses`` K > 1 runs K DDIM chains from independent x_T (seeded by (seed, k)), turns each
-        into a pose, ranks them (service.pipeline.hypotheses) and refines the best one."""
+        into a pose, ranks them (service.pipeline.hypotheses) and refines the best one.
+        ``progress(stage, done, total)`` is called at every stage start, every DDIM step and every RANSAC
+        batch; an exception it raises (a cancelled request, a passed deadline) aborts the work there."""
         timer = _Timer()
+        tick: Progress = progress or (lambda stage, done, total: None)
+        tick("preprocess", 0, 1)
         cfg, pose_cfg = self.config, self.config["pose"]
         src64, ref64 = np.asarray(source, np.float64), np.asarray(target, np.float64)
         c_src, c_ref = src64.mean(0), ref64.mean(0)                        # re-centre before float32 work
@@ -131,6 +136,7 @@ class RegistrationPipeline:
             src_f, ref_f = src.points_f.astype(np.float64), ref.points_f.astype(np.float64)
             ref_tree, src_tree = cKDTree(ref_f), cKDTree(src_f)
             score_pts = src_f[::max(1, len(src_f) // SCORE_POINTS)]         # fitness of K hypotheses on <= ~20 k
+        tick("backbone", 0, 1)
         with timer("backbone"):
             bb = self.backbone.run(**backbone_feed(src, ref))
         schedule = DdimSchedule.from_manifest(self.manifest.data["schedule"], num_steps)
@@ -143,8 +149,8 @@ class RegistrationPipeline:
         hyps: list[Hypothesis] = []
         timer.ms["denoise"] = timer.ms["pose"] = 0.0
         for k in range(k_hyp):
-            chain_cb = None if on_step is None else (
-                lambda i, n, k=k: on_step(k * schedule.num_steps + i, total_steps))
+            tick("denoise", k * schedule.num_steps, total_steps)
+            chain_cb = lambda i, n, k=k: tick("denoise", k * schedule.num_steps + i, total_steps)  # noqa: E731
             t0 = time.perf_counter()
             res = sample(self.denoiser, schedule, feats, (len(src.points_c), len(ref.points_c)),
                          np.random.default_rng([seed, k]), float(cfg["matching"]["noise_scale"]), chain_cb)
@@ -153,7 +159,7 @@ class RegistrationPipeline:
             s_pts = src.points_c[corr[:, 0].astype(np.int64)].astype(np.float64)
             r_pts = ref.points_c[corr[:, 1].astype(np.int64)].astype(np.float64)
             rr = ransac_rigid(s_pts, r_pts, corr[:, 2], float(pose_cfg["inlier_threshold"]), iters,
-                              np.random.default_rng([seed, k, 1]))
+                              np.random.default_rng([seed, k, 1]), tick=lambda k=k: tick("pose", k, k_hyp))
             score, _ = fitness_rmse(score_pts, ref_tree, rr.transform_src_to_ref, 2.0 * vs)
             hyps.append(Hypothesis(rr.transform_src_to_ref, score,
                                    float(rr.inlier_mask.mean()) if len(corr) else 0.0, int(rr.inlier_mask.sum()),
@@ -165,6 +171,7 @@ class RegistrationPipeline:
         best = ranked[0]
         transform_c, corr = best.transform_c, best.correspondences
         if refine:
+            tick("refine", 0, 1)
             with timer("refine"):
                 transform_c = icp_point_to_point(src_f, ref_tree, ref_f, transform_c,
                                                  float(pose_cfg["icp_max_distance"]), int(pose_cfg["icp_iterations"]))

@@ -7,6 +7,7 @@ Transforms are named ``transform_src_to_ref`` (4, 4): p_ref = R @ p_src + t.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -92,10 +93,11 @@ def _edge_consistent(src: F64, ref: F64, idx: NDArray[np.int64], ratio: float) -
 
 
 def ransac_rigid(src: F64, ref: F64, weights: F64, threshold: float, iterations: int,
-                 rng: np.random.Generator, batch: int = 5000, edge_ratio: float = 0.9) -> RansacResult:
+                 rng: np.random.Generator, batch: int = 5000, edge_ratio: float = 0.9,
+                 tick: Callable[[], None] | None = None) -> RansacResult:
     """RANSAC over correspondences (3-point samples drawn with probability ~ weight, pruned by the edge-length
     check), scored by the summed weight of inliers, then inlier-reweighted Procrustes:
-    (K, 3), (K, 3), (K,) -> RansacResult."""
+    (K, 3), (K, 3), (K,) -> RansacResult. ``tick()`` runs before each batch (it may raise to abort)."""
     k = len(src)
     if k < 3:
         return RansacResult(np.eye(4), np.zeros(k, dtype=bool), 0)
@@ -104,6 +106,8 @@ def ransac_rigid(src: F64, ref: F64, weights: F64, threshold: float, iterations:
     thr2 = threshold ** 2
     done = 0
     while done < iterations:
+        if tick is not None:
+            tick()
         h = min(batch, iterations - done)
         done += h
         idx = rng.choice(k, size=(h, 3), p=p)

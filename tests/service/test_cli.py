@@ -1,0 +1,65 @@
+"""Tier 5, CLI: ``diffreg register`` runs the same pipeline in-process and writes the /register document."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+
+from service.cli import main
+from tests.conftest import ROOT
+from tests.service.test_api import ply_bytes
+
+
+def write_pair(tmp_path, golden_dir):
+    case = np.load(golden_dir / "case_000.npz")
+    (tmp_path / "s.ply").write_bytes(ply_bytes(case["src"]))
+    (tmp_path / "t.ply").write_bytes(ply_bytes(case["ref"]))
+    return tmp_path / "s.ply", tmp_path / "t.ply"
+
+
+def test_cli_register_writes_the_http_document(tmp_path, golden_dir, capsys):
+    s, t = write_pair(tmp_path, golden_dir)
+    out = tmp_path / "r.json"
+    rc = main(["--model-dir", str(golden_dir), "--threads", "1", "register", str(s), str(t), "--out", str(out),
+               "--hypotheses", "2", "--num-steps", "3", "--seed", "5"])
+    assert rc == 0
+    doc = json.loads(out.read_text())
+    assert np.array(doc["transformation"]).shape == (4, 4) and len(doc["hypotheses"]) == 2
+    assert doc["num_steps"] == 3 and doc["seed"] == 5 and doc["request_id"].startswith("cli-")
+    assert "register" in capsys.readouterr().err          # the progress bar went to stderr
+
+
+def test_cli_matches_the_pipeline(tmp_path, golden_dir, capsys):
+    from service.pipeline import RegistrationPipeline
+    from service.pipeline.parse import parse_cloud
+    s, t = write_pair(tmp_path, golden_dir)
+    rc = main(["--model-dir", str(golden_dir), "register", str(s), str(t), "--quiet", "--seed", "2"])
+    doc = json.loads(capsys.readouterr().out)
+    p = RegistrationPipeline.load(golden_dir, threads=1)
+    want = p.register(parse_cloud(s.read_bytes(), "s.ply"), parse_cloud(t.read_bytes(), "t.ply"), seed=2)
+    assert rc == 0
+    np.testing.assert_allclose(doc["transformation"], want.transformation, atol=1e-9)
+
+
+def test_cli_bad_input_exit_2(tmp_path, golden_dir, capsys):
+    bad = tmp_path / "bad.ply"
+    bad.write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\nend_header\n1 2\n")
+    assert main(["--model-dir", str(golden_dir), "register", str(bad), str(bad)]) == 2
+    assert "source" in capsys.readouterr().err
+    assert main(["--model-dir", str(golden_dir), "register", str(tmp_path / "nope.ply"), str(bad)]) == 2
+
+
+def test_cli_bad_model_dir_exit_3(tmp_path, capsys):
+    s = tmp_path / "s.xyz"
+    s.write_text("\n".join(f"{i % 10} {i // 10 % 10} {i // 100}" for i in range(500)))
+    assert main(["--model-dir", str(tmp_path), "register", str(s), str(s)]) == 3
+    assert "model" in capsys.readouterr().err
+
+
+def test_cli_entry_point_runs_as_module(golden_dir):
+    r = subprocess.run([sys.executable, "-m", "service.cli", "--model-dir", str(golden_dir), "models"],
+                       capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["model_name"] == "diffreg-pc2pc-tiny"
