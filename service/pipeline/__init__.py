@@ -26,6 +26,7 @@ from service.pipeline.sampler import sample
 MIN_SUPERPOINTS = 16
 Progress = Callable[[str, int, int], None]   # (stage, done, total); may raise to abort
 SCORE_POINTS = 20000          # fine points used to score each hypothesis
+ICP_POINTS = 50000            # fine source points used by ICP (a 2 M-point scan has ~10^5-10^6 fine points)
 MIN_RANSAC_PER_CHAIN = 5000
 DEFAULT_HYPOTHESES = 3        # K: 18/20 -> 20/20 random motions of the real pair (README)
 
@@ -173,7 +174,8 @@ class RegistrationPipeline:
         if refine:
             tick("refine", 0, 1)
             with timer("refine"):
-                transform_c = icp_point_to_point(src_f, ref_tree, ref_f, transform_c,
+                icp_src = src_f[::max(1, -(-len(src_f) // ICP_POINTS))]
+                transform_c = icp_point_to_point(icp_src, ref_tree, ref_f, transform_c,
                                                  float(pose_cfg["icp_max_distance"]), int(pose_cfg["icp_iterations"]))
         with timer("evaluate"):
             fitness, rmse = fitness_rmse(src_f, ref_tree, transform_c, 2.0 * vs)
