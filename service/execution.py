@@ -99,6 +99,12 @@ class Executor:
             self.waiting += 1
         self._changed()
 
+    def withdraw(self) -> None:
+        """Give back a place reserved by ``admit`` without running (the request failed before it ran)."""
+        with self._lock:
+            self.waiting -= 1
+        self._changed()
+
     async def run(self, fn: Callable[[], T], token: CancelToken, watch: Callable[[], Awaitable[bool]] | None = None,
                   wait_forever: bool = False) -> T:
         """After ``admit``: wait for a slot (503 after queue_timeout_s unless wait_forever), run ``fn`` in a

@@ -76,28 +76,33 @@ async def _read_body(request: Request, limit: int) -> bytes:
 _FORM_FILES = ("source", "target")
 
 
+def _parse_json(body: bytes, settings: Settings, limits: dict[str, int]
+                ) -> tuple[np.ndarray, np.ndarray, RegisterOptions]:
+    try:
+        raw = json.loads(body)
+    except ValueError as e:
+        raise BadInput(f"request body is not valid JSON: {e}") from None
+    if not isinstance(raw, dict):
+        raise BadInput("JSON body must be an object with 'source' and 'target'")
+    for name in _FORM_FILES:   # check sizes before pydantic builds millions of floats
+        v = raw.get(name)
+        if isinstance(v, list) and len(v) > settings.max_points:
+            raise TooLarge(f"{name}: {len(v)} points; the limit is {settings.max_points}")
+    try:
+        req = RegisterJSON.model_validate(raw)
+    except ValidationError as e:
+        raise BadInput(_validation_detail(e)) from None
+    src = parse_points_json(req.source, field="source", **limits)
+    ref = parse_points_json(req.target, field="target", **limits)
+    return src, ref, RegisterOptions(**req.model_dump(exclude={"source", "target"}))
+
+
 async def _parse_request(request: Request, settings: Settings) -> tuple[np.ndarray, np.ndarray, RegisterOptions]:
     body = await _read_body(request, int(settings.max_upload_mb * 1024 * 1024))
     ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
     limits = {"max_points": settings.max_points, "min_points": settings.min_points}
-    if ctype == "application/json":
-        try:
-            raw = json.loads(body)
-        except ValueError as e:
-            raise BadInput(f"request body is not valid JSON: {e}") from None
-        if not isinstance(raw, dict):
-            raise BadInput("JSON body must be an object with 'source' and 'target'")
-        for name in _FORM_FILES:   # check sizes before pydantic builds millions of floats
-            v = raw.get(name)
-            if isinstance(v, list) and len(v) > settings.max_points:
-                raise TooLarge(f"{name}: {len(v)} points; the limit is {settings.max_points}")
-        try:
-            req = RegisterJSON.model_validate(raw)
-        except ValidationError as e:
-            raise BadInput(_validation_detail(e)) from None
-        src = parse_points_json(req.source, field="source", **limits)
-        ref = parse_points_json(req.target, field="target", **limits)
-        return src, ref, RegisterOptions(**req.model_dump(exclude={"source", "target"}))
+    if ctype == "application/json":   # json + pydantic on big arrays take a while: off the event loop
+        return await run_in_threadpool(_parse_json, body, settings, limits)
     if ctype == "multipart/form-data":
         try:
             form = await request.form(max_files=3, max_fields=16)  # one extra file gets a named error below
@@ -203,10 +208,14 @@ def _record(request: Request, result: RegistrationResult) -> None:
              response_model=RegisterResponse, response_model_exclude_none=True, responses=_REGISTER_RESPONSES,
              openapi_extra=_REGISTER_BODY)
 async def register(request: Request) -> JSONResponse:
-    pipeline, call, opts, timeout_s = await _prepare_call(request)
-    token = CancelToken(deadline=time.monotonic() + timeout_s)
     ex: Executor = request.app.state.executor
-    ex.admit()
+    ex.admit()                      # 429 before reading a byte of the body: rejections stay cheap under load
+    try:
+        pipeline, call, opts, timeout_s = await _prepare_call(request)
+    except BaseException:
+        ex.withdraw()
+        raise
+    token = CancelToken(deadline=time.monotonic() + timeout_s)
     result = await ex.run(lambda: call(token), token, watch=request.is_disconnected)
     rid = request.state.request_id
     _record(request, result)
