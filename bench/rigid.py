@@ -85,7 +85,7 @@ def errors(est: np.ndarray, gt: np.ndarray) -> tuple[float, float]:
 
 
 def inlier_ratio(src: np.ndarray, ref: np.ndarray, corr: np.ndarray, gt: np.ndarray) -> float:
-    if len(corr) == 0:
+    if len(corr) == 0 or gt is None:        # no ground truth (a non-overlapping pair): nothing is an inlier
         return 0.0
     s = apply_transform(gt, src[corr[:, 0].astype(int)])
     return float((np.linalg.norm(s - ref[corr[:, 1].astype(int)], axis=1) < INLIER_DIST).mean())
@@ -123,9 +123,10 @@ def run_open3d(icp: bool, voxel: float = 0.05) -> Callable[[dict[str, Any]], dic
             [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * voxel)],
             reg.RANSACConvergenceCriteria(100000, 0.999))
         T = np.asarray(res.transformation).copy()
+        fitness, rmse = float(res.fitness), float(res.inlier_rmse)
         if icp:
-            T = np.asarray(reg.registration_icp(s, r, 0.4 * voxel * 2, T,
-                                                reg.TransformationEstimationPointToPlane()).transformation).copy()
+            ri = reg.registration_icp(s, r, 0.4 * voxel * 2, T, reg.TransformationEstimationPointToPlane())
+            T, fitness, rmse = np.asarray(ri.transformation).copy(), float(ri.fitness), float(ri.inlier_rmse)
         dt = time.perf_counter() - t0
         # inlier ratio of the feature correspondences (mutual nearest FPFH neighbours)
         # brute force: FPFH sets hold many identical vectors, and scipy's cKDTree overflowed its stack on one
@@ -135,7 +136,7 @@ def run_open3d(icp: bool, voxel: float = 0.05) -> Callable[[dict[str, Any]], dic
         mutual = np.where(i[j] == np.arange(len(a)))[0]
         corr = np.stack([mutual, j[mutual]], 1)
         ir = inlier_ratio(np.asarray(s.points), np.asarray(r.points), corr, p["gt"])
-        return {"T": T, "time_s": dt, "ir": ir}
+        return {"T": T, "time_s": dt, "ir": ir, "fitness": fitness, "inlier_rmse": rmse}
     return run
 
 

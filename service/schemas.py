@@ -64,6 +64,11 @@ class RegisterResponse(BaseModel):
                                               "`transformation` is the first one, refined")
     ambiguity: float = Field(..., ge=0.0, le=1.0, description="share of hypothesis score held by poses that "
                              "disagree with the answer (> 10 deg or > 0.2 m): 0 = all chains agree")
+    status: str | None = Field(None, description="ok | uncertain | failed (calibrated; absent without a calibration)")
+    confidence: float | None = Field(None, ge=0.0, le=1.0, description="calibrated probability that the answer is "
+                                     "within 15 deg / 0.3 m of the truth (README: Trust)")
+    estimated_overlap: float = Field(..., description="share of the source with target support after alignment")
+    trust_features: dict[str, float] = Field(..., description="the inputs of `confidence`")
     step_transformations: list[list[list[float]]] | None = Field(
         None, description="pose read off x_t at each DDIM step (with return_steps=true)")
     timings_ms: dict[str, float]
@@ -95,6 +100,9 @@ def register_response(result: "RegistrationResult", model: dict[str, str], reque
                      "inlier_ratio": round(h.inlier_ratio, 6), "num_inliers": h.num_inliers, "chain": h.chain}
                     for h in result.hypotheses],
         ambiguity=round(result.ambiguity, 6),
+        status=result.status, confidence=None if result.confidence is None else round(result.confidence, 6),
+        estimated_overlap=round(result.estimated_overlap, 6),
+        trust_features={k: round(v, 6) for k, v in result.trust_features.items()},
         step_transformations=[t.tolist() for t in result.step_transformations] if return_steps else None,
         timings_ms=result.timings_ms,
         model=model,

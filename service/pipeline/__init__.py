@@ -14,14 +14,15 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from service.errors import BadInput
+from service.errors import BadInput, ModelContractError
 from service.pipeline.ddim import DdimSchedule
-from service.pipeline.hypotheses import Hypothesis, ambiguity, rank
+from service.pipeline.hypotheses import Hypothesis, ambiguity, rank, support
 from service.pipeline.manifest import ModelManifest
 from service.pipeline.pose import (extract_correspondences, fitness_rmse, icp_point_to_point, make_transform,
                                    ransac_rigid)
 from service.pipeline.preprocess import CloudInputs, prepare_cloud
 from service.pipeline.sampler import sample
+from service.pipeline.trust import Calibration, trust_features
 
 MIN_SUPERPOINTS = 16
 Progress = Callable[[str, int, int], None]   # (stage, done, total); may raise to abort
@@ -55,6 +56,10 @@ class RegistrationResult:
     step_transformations: list[NDArray[np.float64]]   # pose g_theta read off x_t at each DDIM step (best chain)
     hypotheses: list[HypothesisOut]             # ranked, best first; the answer is hypotheses[0] refined
     ambiguity: float                            # see service.pipeline.hypotheses
+    trust_features: dict[str, float]            # see service.pipeline.trust
+    confidence: float | None                    # calibrated P(correct); None without calibration.json
+    status: str | None                          # ok | uncertain | failed; None without calibration.json
+    estimated_overlap: float                    # share of the source with target support after alignment
     timings_ms: dict[str, float] = field(default_factory=dict)
 
 
@@ -93,8 +98,9 @@ def _input_index(ci: CloudInputs, sp_idx: NDArray[np.float64], tree: cKDTree) ->
 class RegistrationPipeline:
     """Loaded once per process (the lifespan); ``register`` is thread-safe (ORT sessions are)."""
 
-    def __init__(self, manifest: ModelManifest, threads: int) -> None:
+    def __init__(self, manifest: ModelManifest, threads: int, calibration: Calibration | None = None) -> None:
         self.manifest = manifest
+        self.calibration = calibration
         self.config = manifest.config
         self.backbone = manifest.open_graph("backbone", threads)
         self.denoiser = manifest.open_graph("denoiser", threads)
@@ -102,7 +108,12 @@ class RegistrationPipeline:
     @classmethod
     def load(cls, model_dir: Path | str, threads: int = 2) -> "RegistrationPipeline":
         """Raises ModelContractError when anything on disk disagrees with the manifest."""
-        return cls(ModelManifest.load(Path(model_dir)), threads)
+        cal_path = Path(model_dir) / "calibration.json"
+        try:
+            cal = Calibration.load(cal_path) if cal_path.exists() else None
+        except (ValueError, KeyError, TypeError) as e:
+            raise ModelContractError(f"{cal_path}: unusable calibration: {e}") from e
+        return cls(ModelManifest.load(Path(model_dir)), threads, cal)
 
     def _prepare(self, points: NDArray[np.float64], voxel_size: float | None, field_name: str) -> CloudInputs:
         pre = dict(self.config["preprocess"])
@@ -164,7 +175,8 @@ class RegistrationPipeline:
             score, _ = fitness_rmse(score_pts, ref_tree, rr.transform_src_to_ref, 2.0 * vs)
             hyps.append(Hypothesis(rr.transform_src_to_ref, score,
                                    float(rr.inlier_mask.mean()) if len(corr) else 0.0, int(rr.inlier_mask.sum()),
-                                   k, corr, rr.inlier_mask, res.warps))
+                                   k, corr, rr.inlier_mask, res.warps,
+                                   float(res.x0_pred.sum()) / max(1, min(res.x0_pred.shape))))
             timer.ms["denoise"] += (t1 - t0) * 1000.0
             timer.ms["pose"] += (time.perf_counter() - t1) * 1000.0
         timer.ms["denoise"], timer.ms["pose"] = round(timer.ms["denoise"], 2), round(timer.ms["pose"], 2)
@@ -181,6 +193,9 @@ class RegistrationPipeline:
             fitness, rmse = fitness_rmse(src_f, ref_tree, transform_c, 2.0 * vs)
             src_idx = _input_index(src, corr[:, 0], src_tree)
             ref_idx = _input_index(ref, corr[:, 1], ref_tree)
+            feats = trust_features(fitness, rmse, vs, best.score, support(ranked), k_hyp, ambiguity(ranked),
+                                   best.inlier_ratio, best.num_inliers, best.matched_mass)
+            conf = self.calibration.confidence(feats) if self.calibration else None
         eye = np.eye(3)
         uncentre = lambda t: make_transform(eye, c_ref) @ t @ make_transform(eye, -c_src)  # noqa: E731
         timer.ms["total"] = round(sum(timer.ms.values()), 2)
@@ -196,6 +211,9 @@ class RegistrationPipeline:
             hypotheses=[HypothesisOut(uncentre(h.transform_c), h.score, h.inlier_ratio, h.num_inliers, h.chain)
                         for h in ranked],
             ambiguity=ambiguity(ranked),
+            trust_features=feats, confidence=conf,
+            status=self.calibration.status(conf) if self.calibration and conf is not None else None,
+            estimated_overlap=fitness,
             timings_ms=timer.ms,
         )
 

@@ -31,6 +31,7 @@ class Hypothesis:
     correspondences: F64      # (K, 3) [src superpoint, ref superpoint, confidence] of its chain
     inlier_mask: NDArray[np.bool_]
     warps: list[NDArray[np.float32]]
+    matched_mass: float = 0.0 # Sinkhorn mass outside the dustbin: sum(x0_pred) / min(N, M), in [0, 1]
 
 
 def pose_distance(a: F64, b: F64) -> tuple[float, float]:

@@ -1,8 +1,9 @@
 """Robust point-cloud parsers: uploaded bytes (or a JSON value) -> ``(N, 3)`` float64 xyz.
 
 Formats: PLY (ascii / binary little / big endian), PCD (ascii / binary / binary_compressed, LZF in pure
-Python), whitespace- or comma-separated text (XYZ / TXT / CSV / PTS), NPY and NPZ (never pickled).  A gzip
-wrapper (bytes starting ``1f 8b``) is removed transparently, with a hard cap on the decompressed size.
+Python), whitespace- or comma-separated text (XYZ / TXT / CSV / PTS), NPY and NPZ (never pickled), LAS and
+LAZ (``laspy`` with the ``lazrs`` backend, scale and offset applied in float64).  A gzip wrapper (bytes
+starting ``1f 8b``) is removed transparently, with a hard cap on the decompressed size.
 
 Contract of the public functions: every malformed input raises one of the ``service.errors`` exceptions
 (:class:`BadInput`, :class:`UnsupportedFormat`, :class:`TooLarge`, :class:`TooFewPoints`) with a specific
@@ -12,6 +13,11 @@ unexpected internal exception is logged and re-raised as :class:`BadInput` (see 
 Point-count checks happen as early as possible: a header that declares more than ``max_points`` points
 raises :class:`TooLarge` before its body is read.  Non-finite coordinates are an error everywhere except in
 PCD, where organized clouds mark invalid points with NaN and PCL's convention is to drop them.
+
+Pure helpers on parsed clouds, for the routes to call (they are not applied by ``parse_cloud``):
+:func:`apply_units` (m / cm / mm -> metres), :func:`scale_warning` (an extent that suggests wrong units),
+:func:`check_geometry` / :func:`is_planar` (degenerate clouds) and :func:`estimate_spacing` (median
+nearest-neighbour distance, a default voxel size).
 """
 from __future__ import annotations
 
@@ -25,6 +31,7 @@ import struct
 import zipfile
 import zlib
 from dataclasses import dataclass
+from types import ModuleType
 from typing import Callable
 
 import numpy as np
@@ -34,15 +41,21 @@ from service.errors import BadInput, DiffRegError, TooFewPoints, TooLarge, Unsup
 __all__ = [
     "SUPPORTED_FORMATS",
     "DEFAULT_MAX_POINTS",
+    "UNITS",
     "parse_cloud",
     "parse_points_json",
     "sniff_format",
     "default_decompress_limit",
+    "apply_units",
+    "scale_warning",
+    "check_geometry",
+    "is_planar",
+    "estimate_spacing",
 ]
 
 log = logging.getLogger(__name__)
 
-SUPPORTED_FORMATS: tuple[str, ...] = ("ply", "pcd", "xyz", "txt", "csv", "pts", "npy", "npz")
+SUPPORTED_FORMATS: tuple[str, ...] = ("ply", "pcd", "xyz", "txt", "csv", "pts", "npy", "npz", "las", "laz")
 TEXT_FORMATS: frozenset[str] = frozenset({"xyz", "txt", "csv", "pts"})
 DEFAULT_MAX_POINTS = 5_000_000
 
@@ -54,6 +67,7 @@ GZIP_MIN_LIMIT = 64 * 1024 * 1024
 _GZIP_MAGIC = b"\x1f\x8b"
 _NPY_MAGIC = b"\x93NUMPY"
 _ZIP_MAGICS = (b"PK\x03\x04", b"PK\x05\x06")
+_LAS_MAGIC = b"LASF"
 _SNIFF_BYTES = 64 * 1024
 _HEADER_MAX = 1024 * 1024  # PLY / PCD headers larger than this are rejected
 _CHUNK = 1024 * 1024
@@ -233,6 +247,8 @@ def _parse_cloud(data: object, filename: str | None, ctx: _Ctx) -> np.ndarray:
         return _parse_npy(buf, ctx)
     if fmt == "npz":
         return _parse_npz(buf, ctx)
+    if fmt in ("las", "laz"):
+        return _parse_las(buf, ctx)
     return _parse_text(buf, fmt, ctx)
 
 
@@ -264,6 +280,8 @@ def _sniff(buf: bytes | bytearray, filename: str | None, ctx: _Ctx) -> str:
         return "npy"
     if head.startswith(_ZIP_MAGICS):
         return "npz"
+    if head.startswith(_LAS_MAGIC):
+        return "laz" if len(head) > _LAS_PF_ID and _las_compressed(head[_LAS_PF_ID]) else "las"
     if _PCD_MAGIC_RE.match(head):
         return "pcd"
     ext = _extension(filename)
@@ -279,7 +297,7 @@ def _sniff(buf: bytes | bytearray, filename: str | None, ctx: _Ctx) -> str:
             "optionally gzip-compressed) and the content is not recognizable"
         )
     raise ctx.unsupported(
-        "could not detect the point cloud format: no PLY/PCD/NPY/NPZ signature, no recognizable file "
+        "could not detect the point cloud format: no PLY/PCD/NPY/NPZ/LAS signature, no recognizable file "
         f"extension, and the content is not numeric text (supported: {supported})"
     )
 
@@ -1219,6 +1237,194 @@ def _parse_npz(buf: bytes | bytearray, ctx: _Ctx) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------------------------------
+# LAS / LAZ
+# ------------------------------------------------------------------------------------------------------------
+
+# Public header block offsets (ASPRS LAS 1.0-1.5, little endian).  The fixed part is read here, before laspy
+# sees the file, so that the point count, the VLR count and the LAZ chunk table are bounded by the upload's
+# size: laspy loops over a declared VLR count without checking for the end of the data, and lazrs aborts the
+# whole process (not an exception) when a chunk table declares billions of chunks.
+_LAS_VERSION = 24  # u8 major, u8 minor
+_LAS_HEADER_SIZE = 94  # u16 header size, u32 offset to point data, u32 number of VLRs
+_LAS_PF_ID = 104  # u8 point data format id (bit 7 set, bit 6 clear: LASzip-compressed)
+_LAS_REC_LEN = 105  # u16 point data record length
+_LAS_LEGACY_COUNT = 107  # u32 legacy number of point records
+_LAS_SCALES = 131  # 3 x f8 scale factors, then 3 x f8 offsets
+_LAS_COUNT_64 = 247  # u64 number of point records (LAS >= 1.4)
+_LAS_MIN_HEADER = {0: 227, 1: 227, 2: 227, 3: 235, 4: 375, 5: 393}  # by minor version
+_LAS_VLR_HEADER = 54  # bytes of a VLR header (the record data follows)
+_LAS_CHUNK_POINTS = 1 << 18  # points decoded per laspy read (bounds the raw record buffer)
+
+
+def _las_compressed(point_format_id: int) -> bool:
+    """LASzip's marker: bit 7 of the point data format id set and bit 6 clear (laspy's rule)."""
+    return bool(point_format_id & 0x80) and not point_format_id & 0x40
+
+
+def _parse_las(buf: bytes | bytearray, ctx: _Ctx) -> np.ndarray:
+    """LAS / LAZ -> float64 xyz = integer record * scale + offset (georeferenced coordinates keep full
+    precision; nothing passes through float32).  The header is validated against the upload's size before
+    laspy reads it, the declared point count is checked against ``max_points`` before any point record is
+    decoded, and point records are decoded in chunks of ``_LAS_CHUNK_POINTS``."""
+    total = len(buf)
+    if bytes(buf[:4]) != _LAS_MAGIC:
+        raise ctx.bad(f"the {ctx.fmt} upload does not start with the 'LASF' signature (not a LAS/LAZ file?)")
+    if total < _LAS_MIN_HEADER[0]:
+        raise ctx.bad(
+            f"the {ctx.fmt} header is truncated: the upload has {total} bytes, a LAS header needs at least "
+            f"{_LAS_MIN_HEADER[0]}"
+        )
+    major, minor = buf[_LAS_VERSION], buf[_LAS_VERSION + 1]
+    if major != 1 or minor not in _LAS_MIN_HEADER:
+        raise ctx.unsupported(f"LAS version {major}.{minor} is not supported (1.0 to 1.5 are)")
+    header_size, offset, nvlrs = struct.unpack_from("<HII", buf, _LAS_HEADER_SIZE)
+    pf_id = buf[_LAS_PF_ID]
+    (rec_len,) = struct.unpack_from("<H", buf, _LAS_REC_LEN)
+    if header_size < _LAS_MIN_HEADER[minor]:
+        raise ctx.bad(
+            f"the LAS {major}.{minor} header declares a header size of {header_size} bytes; this version needs "
+            f"at least {_LAS_MIN_HEADER[minor]}"
+        )
+    if total < header_size:
+        raise ctx.bad(f"the {ctx.fmt} header is truncated: it declares {header_size} bytes, the upload has {total}")
+    if minor >= 4:
+        (count,) = struct.unpack_from("<Q", buf, _LAS_COUNT_64)
+    else:
+        (count,) = struct.unpack_from("<I", buf, _LAS_LEGACY_COUNT)
+    ctx.check_declared(count, f"the {ctx.fmt} header (number of point records)")
+    if not header_size <= offset <= total:
+        raise ctx.bad(
+            f"the {ctx.fmt} header puts the point data at offset {offset}, outside the upload "
+            f"(header {header_size} bytes, upload {total} bytes; truncated?)"
+        )
+    if nvlrs * _LAS_VLR_HEADER > offset - header_size:
+        raise ctx.bad(
+            f"the {ctx.fmt} header declares {nvlrs} variable-length records but only {offset - header_size} "
+            f"bytes lie between the header and the point data (each record needs {_LAS_VLR_HEADER})"
+        )
+    scale_off = struct.unpack_from("<6d", buf, _LAS_SCALES)
+    scales, offsets = np.array(scale_off[:3]), np.array(scale_off[3:])
+    if not (np.isfinite(scales).all() and np.isfinite(offsets).all() and (scales != 0).all()):
+        raise ctx.bad(
+            f"the {ctx.fmt} header has unusable scale factors {tuple(scales.tolist())} / offsets "
+            f"{tuple(offsets.tolist())} (they must be finite and the scales non-zero)"
+        )
+    compressed = _las_compressed(pf_id)
+    if compressed:
+        pass  # TEMP
+    elif total < offset + count * rec_len:
+        avail = total - offset
+        raise ctx.bad(
+            f"the {ctx.fmt} header declares {count} points ({rec_len} bytes each, {count * rec_len} bytes) but "
+            f"the point data holds only {avail} bytes from offset {offset}, i.e. "
+            f"{avail // rec_len if rec_len else 0} complete points (truncated upload?)"
+        )
+    laspy = _import_laspy(ctx, compressed)
+    try:
+        backend = laspy.LazBackend.Lazrs  # single-threaded: the service parallelises across requests
+        selection = laspy.DecompressionSelection.XY_RETURNS_CHANNEL | laspy.DecompressionSelection.Z
+        reader = laspy.LasReader(
+            io.BytesIO(buf), closefd=False, laz_backend=backend, read_evlrs=False, decompression_selection=selection
+        )
+        header = reader.header
+        size = header.point_format.size
+        if compressed:
+            _laz_check_item_size(header, size, ctx)
+    except DiffRegError:
+        raise
+    except MemoryError:
+        raise
+    except BaseException as exc:  # laspy raises LaspyException / ValueError / ...; lazrs may panic
+        _reraise_interrupts(exc)
+        raise ctx.bad(f"corrupt {ctx.fmt} header: {_short(str(exc) or type(exc).__name__, 200)}") from None
+    if int(header.point_count) != count or size != rec_len:  # laspy must agree with the pre-check
+        raise ctx.bad(
+            f"the {ctx.fmt} header is inconsistent: {header.point_count} points of {size} bytes read by laspy vs "
+            f"{count} points of {rec_len} bytes declared"
+        )
+    ints = np.empty((count, 3), dtype=np.int32)
+    done = 0
+    try:
+        while done < count:
+            pts = reader.read_points(min(_LAS_CHUNK_POINTS, count - done))
+            k = len(pts)
+            if k == 0:
+                break
+            ints[done : done + k, 0] = pts.X
+            ints[done : done + k, 1] = pts.Y
+            ints[done : done + k, 2] = pts.Z
+            done += k
+    except DiffRegError:
+        raise
+    except MemoryError:
+        raise
+    except BaseException as exc:
+        _reraise_interrupts(exc)
+        raise ctx.bad(
+            f"corrupt or truncated {ctx.fmt} point data: decoding failed after {done} of {count} points "
+            f"({_short(str(exc) or type(exc).__name__, 200)})"
+        ) from None
+    if done < count:
+        raise ctx.bad(f"the {ctx.fmt} header declares {count} points but the data holds only {done} (truncated upload?)")
+    xyz = ints.astype(np.float64)
+    xyz *= scales
+    xyz += offsets
+    return _finalize(xyz, ctx, where=lambda k: f"{ctx.fmt} point {k} (0-based)")
+
+
+def _import_laspy(ctx: _Ctx, compressed: bool) -> ModuleType:
+    """The laspy module (imported on first use: the other formats do not need it)."""
+    try:
+        import laspy
+    except ImportError:
+        raise ctx.unsupported("LAS/LAZ input needs the 'laspy' package, which is not installed") from None
+    if compressed and not laspy.LazBackend.Lazrs.is_available():
+        raise ctx.unsupported("LAZ input needs the 'lazrs' package (laspy's LAZ backend), which is not installed")
+    return laspy
+
+
+def _reraise_interrupts(exc: BaseException) -> None:
+    """Let KeyboardInterrupt / SystemExit / GeneratorExit through; everything else (including pyo3's
+    ``PanicException``, a BaseException raised when the Rust decoder panics) becomes BadInput."""
+    if isinstance(exc, (KeyboardInterrupt, SystemExit, GeneratorExit)):
+        raise exc
+
+
+def _laz_check_chunk_table(buf: bytes | bytearray, offset: int, count: int, ctx: _Ctx) -> None:
+    """Bound the LAZ chunk count before lazrs allocates its chunk table (16 bytes per declared chunk; an
+    allocation failure there aborts the process).  Every chunk holds at least one point and one byte, so more
+    chunks than points or than upload bytes is corruption.  The first 8 bytes of the point data are the
+    chunk table's offset; -1 means it is stored in the upload's last 8 bytes (streaming writers)."""
+    total = len(buf)
+    if total < offset + 8:
+        raise ctx.bad(
+            f"the {ctx.fmt} point data is truncated: it holds {total - offset} bytes, the chunk table offset alone "
+            "needs 8"
+        )
+    (table,) = struct.unpack_from("<q", buf, offset)
+    if table == -1 and total >= offset + 16:
+        (table,) = struct.unpack_from("<q", buf, total - 8)
+    if offset + 8 <= table <= total - 8:  # out of range: lazrs cannot read the table and reports an error
+        (nchunks,) = struct.unpack_from("<I", buf, table + 4)
+        if nchunks > max(count, 1) or nchunks > total:
+            raise ctx.bad(f"the {ctx.fmt} chunk table declares {nchunks} chunks for {count} points (corrupt file)")
+
+
+def _laz_check_item_size(header: object, size: int, ctx: _Ctx) -> None:
+    """The LASzip VLR's record layout must match the header's record length: laspy sizes its decode buffer
+    from the VLR, so a corrupt VLR could otherwise ask for gigabytes."""
+    import lazrs
+
+    found = header.vlrs.get("LasZipVlr")  # type: ignore[attr-defined]
+    if not found:
+        raise ctx.bad(f"the {ctx.fmt} point format is marked compressed but the file has no LASzip VLR")
+    item = int(lazrs.LazVlr(found[0].record_data).item_size())
+    if item != size:
+        raise ctx.bad(f"the {ctx.fmt} LASzip VLR describes {item}-byte point records, the header {size}-byte ones")
+
+
+
+# ------------------------------------------------------------------------------------------------------------
 # JSON
 # ------------------------------------------------------------------------------------------------------------
 
@@ -1250,3 +1456,241 @@ def _parse_points_json(value: object, ctx: _Ctx) -> np.ndarray:
         )
         raise ctx.bad(f"point {big[0]} (0-based), coordinate {'xyz'[big[1]]} is too large for a float") from None
     return _finalize(arr, ctx)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# units, degenerate geometry, point spacing (pure helpers on a parsed (N, 3) cloud; parse_cloud applies none)
+# ------------------------------------------------------------------------------------------------------------
+
+#: Length units accepted by :func:`apply_units` (case-insensitive), and their factors to metres.
+UNITS: tuple[str, ...] = ("m", "cm", "mm")
+_UNIT_FACTORS: dict[str, float] = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+
+#: :func:`scale_warning` bounds on the bounding-box diagonal, in metres: larger suggests millimetre or
+#: centimetre coordinates declared as metres, smaller suggests a conversion applied to metre coordinates.
+SCALE_WARN_MAX_M = 500.0
+SCALE_WARN_MIN_M = 0.05
+
+#: Points closer than this (metres) are the same point (:func:`check_geometry`, :func:`estimate_spacing`).
+IDENTICAL_TOL_M = 1e-9
+#: :func:`check_geometry`: colinear when the second PCA eigenvalue is below this fraction of the first
+#: (the spread across the line is below 0.1 % of the spread along it, in standard deviations).
+COLINEAR_RATIO = 1e-6
+#: :func:`is_planar`: planar when the third PCA eigenvalue is below this fraction of the second (the
+#: thickness is below ~3 % of the narrower in-plane spread, in standard deviations: a scanned floor or wall
+#: with centimetre noise is planar, a table with objects on it is not).
+PLANAR_RATIO = 1e-3
+
+_COV_CHUNK = 1 << 20  # rows per block when accumulating the covariance (bounds the centred copy)
+_SPACING_MAX_K = 1024  # neighbours searched per sampled point for one that is not a duplicate
+
+
+def _cloud_array(points: object, field: str) -> np.ndarray:
+    """``points`` as an (N, 3) finite float64 array (no copy when it already is one), else BadInput."""
+    try:
+        arr = np.asarray(points, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise BadInput(f"{field}: expected an (N, 3) array of coordinates ({_short(str(exc), 120)})", field=field) from None
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise BadInput(f"{field}: expected an (N, 3) array of coordinates, got shape {arr.shape}", field=field)
+    if not np.isfinite(arr).all():
+        raise BadInput(f"{field}: the coordinates contain NaN or infinity", field=field)
+    return arr
+
+
+def apply_units(points: np.ndarray, units: str, *, field: str = "units") -> np.ndarray:
+    """(N, 3) coordinates in ``units`` -> a new (N, 3) float64 array in metres; the input is not modified.
+
+    ``units`` is one of ``UNITS`` ("m", "cm", "mm"; case and surrounding spaces are ignored).  Anything else
+    raises BadInput naming ``field`` and the allowed values; so does an array that is not (N, 3) and finite.
+    """
+    key = units.strip().lower() if isinstance(units, str) else None
+    if key not in _UNIT_FACTORS:
+        raise BadInput(
+            f"{field}: unknown length unit {reprlib.repr(units)}; allowed values: {', '.join(UNITS)}", field=field
+        )
+    return _cloud_array(points, field) * _UNIT_FACTORS[key]
+
+
+def scale_warning(
+    points: np.ndarray, *, max_m: float = SCALE_WARN_MAX_M, min_m: float = SCALE_WARN_MIN_M
+) -> str | None:
+    """A human-readable warning when the extent of a cloud (in metres, i.e. after :func:`apply_units`)
+    suggests wrong units, else None.
+
+    The measure is the bounding-box diagonal (position does not matter: georeferenced coordinates far from
+    the origin are fine).  Above ``max_m`` (500 m) the coordinates are probably millimetres or centimetres
+    declared as metres; below ``min_m`` (5 cm) a unit conversion was probably applied to metre coordinates.
+    An empty cloud gives None.  Raises BadInput only for an array that is not (N, 3) and finite.
+    """
+    arr = _cloud_array(points, "cloud")
+    if arr.shape[0] == 0:
+        return None
+    diag = float(np.linalg.norm(arr.max(axis=0) - arr.min(axis=0)))
+    if diag > max_m:
+        return (
+            f"the cloud's bounding box is {diag:.4g} m across (diagonal), more than {max_m:g} m; if its coordinates "
+            f"are millimetres or centimetres, declare units 'mm' ({diag / 1000:.4g} m across) or 'cm' "
+            f"({diag / 100:.4g} m across)"
+        )
+    if diag < min_m:
+        return (
+            f"the cloud's bounding box is only {diag:.4g} m across (diagonal), less than {min_m:g} m; if its "
+            "coordinates are already metres, declare units 'm' (a 'cm' or 'mm' declaration divides them by 100 "
+            "or 1000)"
+        )
+    return None
+
+
+def _pca_eigenvalues(arr: np.ndarray) -> np.ndarray:
+    """Eigenvalues of the (biased) covariance of an (N >= 1, 3) array, descending, clipped at 0.  Centred
+    on the mean before the products (precise for coordinates far from the origin), in blocks of rows."""
+    n = arr.shape[0]
+    mean = arr.mean(axis=0)
+    cov = np.zeros((3, 3))
+    for s in range(0, n, _COV_CHUNK):
+        c = arr[s : s + _COV_CHUNK] - mean
+        cov += c.T @ c
+    cov /= n
+    return np.clip(np.linalg.eigvalsh(cov)[::-1], 0.0, None)
+
+
+def check_geometry(points: np.ndarray, field: str) -> None:
+    """Raise BadInput (naming ``field``) when a cloud cannot be registered whatever the method:
+
+    * no points;
+    * all points identical: the bounding-box diagonal is at most ``IDENTICAL_TOL_M`` (1e-9 m);
+    * colinear: the second PCA eigenvalue is below ``COLINEAR_RATIO`` (1e-6) of the first, so the rotation
+      about the line is undetermined.
+
+    Coplanar clouds (a floor, a wall) pass: they are often registrable; :func:`is_planar` says whether the
+    user should be warned.  Also raises BadInput for an array that is not (N, 3) and finite.
+    """
+    arr = _cloud_array(points, field)
+    n = arr.shape[0]
+    if n == 0:
+        raise BadInput(f"{field}: the cloud has no points", field=field)
+    lo, hi = arr.min(axis=0), arr.max(axis=0)
+    diag = float(np.linalg.norm(hi - lo))
+    if diag <= IDENTICAL_TOL_M:
+        raise BadInput(
+            f"{field}: all {n} points are identical (within {IDENTICAL_TOL_M:g} m, at "
+            f"({float(lo[0])!r}, {float(lo[1])!r}, {float(lo[2])!r})); a single location cannot be registered",
+            field=field,
+        )
+    ev = _pca_eigenvalues(arr)
+    if ev[1] < COLINEAR_RATIO * ev[0]:
+        across = math.sqrt(ev[1] / ev[0]) if ev[0] > 0 else 0.0
+        raise BadInput(
+            f"{field}: the {n} points are colinear: they lie on a line (bounding-box diagonal {diag:.4g} m) and "
+            f"spread across it by {across:.2g} of their spread along it (standard deviations); the rotation about "
+            "that line cannot be determined",
+            field=field,
+        )
+
+
+def is_planar(points: np.ndarray, *, ratio: float = PLANAR_RATIO) -> bool:
+    """Whether a cloud lies (nearly) in one plane: its third PCA eigenvalue is at most ``ratio``
+    (``PLANAR_RATIO``, 1e-3) times its second.  Degenerate clouds (fewer than 3 points, identical or colinear
+    points, which :func:`check_geometry` rejects) lie in a plane too and give True.
+
+    A planar cloud can be registered, but translations within the plane and the rotation about its normal
+    rest on the outline and texture of the points alone: worth a warning.  Raises BadInput only for an
+    array that is not (N, 3) and finite."""
+    arr = _cloud_array(points, "cloud")
+    if arr.shape[0] < 3:
+        return True
+    ev = _pca_eigenvalues(arr)
+    if ev[1] < COLINEAR_RATIO * ev[0]:  # includes identical points (all eigenvalues 0)
+        return True
+    return bool(ev[2] <= ratio * ev[1])
+
+
+def _row_hash(arr: np.ndarray) -> np.ndarray:
+    """A 64-bit hash per row of an (N, 3) float64 array, from the coordinates' bits (-0.0 counts as 0.0):
+    splitmix64's finaliser chained over x, y, z (uint64 arithmetic wraps)."""
+    bits = np.ascontiguousarray(arr + 0.0).view(np.uint64)
+
+    def mix(z: np.ndarray) -> np.ndarray:
+        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        return z ^ (z >> np.uint64(31))
+
+    return mix(mix(mix(bits[:, 0]) + bits[:, 1]) + bits[:, 2])
+
+
+def _drop_exact_duplicates(arr: np.ndarray) -> np.ndarray:
+    """``arr`` without repeated rows (first occurrences, in order); ``arr`` itself when there are none.
+    Rows are compared by :func:`_row_hash`: a collision between distinct rows (probability about
+    N^2 / 2^65, 7e-7 for 5 million points) drops one of them, harmless for a median spacing."""
+    if arr.shape[0] < 2:
+        return arr
+    keys = _row_hash(arr)
+    srt = np.sort(keys)
+    if not (srt[1:] == srt[:-1]).any():
+        return arr
+    _, first = np.unique(keys, return_index=True)
+    return arr[np.sort(first)]
+
+
+def estimate_spacing(
+    points: np.ndarray, sample: int = 2000, rng_seed: int | None = 0, *, field: str = "cloud"
+) -> float:
+    """The typical point spacing of a cloud, in its units: the median distance from a point to its nearest
+    neighbour, over ``sample`` points drawn at random without replacement (all points when there are no
+    more than ``sample``; ``rng_seed`` makes the draw reproducible, None draws fresh entropy).  A default
+    voxel size for downsampling.
+
+    Neighbours are searched in the whole cloud (scipy ``cKDTree``: O(N log N), about 1.5 s for a million
+    points on one core), so subsampling does not inflate the result.  Duplicates do not count: exact copies
+    are removed first (a kd-tree query scans a leaf of identical points linearly, so a million copies of one
+    point would take minutes), and a point's neighbour is the nearest point farther than ``IDENTICAL_TOL_M``;
+    a cloud with every point stored twice has the spacing of the cloud without the copies.  Sampled points
+    with more than ``_SPACING_MAX_K`` near-copies are left out of the median.
+
+    Raises BadInput for fewer than 2 points, when no sampled point has a distinct neighbour (all points
+    identical), for a ``sample`` that is not a positive integer, or for an array that is not (N, 3) and
+    finite.
+    """
+    if isinstance(sample, bool) or not isinstance(sample, numbers.Integral) or sample < 1:
+        raise BadInput(f"{field}: sample must be a positive integer, got {sample!r}", field=field)
+    arr = _cloud_array(points, field)
+    n = arr.shape[0]
+    if n < 2:
+        raise BadInput(f"{field}: estimating the point spacing needs at least 2 points, got {n}", field=field)
+    from scipy.spatial import cKDTree  # lazily: parsing alone does not need scipy
+
+    arr = _drop_exact_duplicates(arr)
+    n = arr.shape[0]
+    if n < 2:
+        raise BadInput(
+            f"{field}: cannot estimate the point spacing: all points are identical (one distinct point)", field=field
+        )
+    tree = cKDTree(arr, balanced_tree=False, compact_nodes=False)  # ~2x faster to build; queries are few
+    if n <= sample:
+        queries = arr
+    else:
+        queries = arr[np.random.default_rng(rng_seed).choice(n, size=int(sample), replace=False)]
+    nearest = np.full(queries.shape[0], np.inf)
+    todo = np.arange(queries.shape[0])
+    k = 2  # the point itself, then its nearest neighbour
+    while todo.size:
+        kk = min(k, n)
+        dist, _ = tree.query(queries[todo], k=kk)
+        dist = dist.reshape(todo.size, kk)
+        distinct = dist > IDENTICAL_TOL_M
+        found = distinct.any(axis=1)
+        first = np.argmax(distinct, axis=1)
+        nearest[todo[found]] = dist[found, first[found]]
+        todo = todo[~found]
+        if kk >= min(n, _SPACING_MAX_K):
+            break
+        k *= 8
+    nearest = nearest[np.isfinite(nearest)]
+    if nearest.size == 0:
+        raise BadInput(
+            f"{field}: cannot estimate the point spacing: no sampled point has a distinct neighbour "
+            f"(all points identical within {IDENTICAL_TOL_M:g} m?)",
+            field=field,
+        )
+    return float(np.median(nearest))

@@ -1,0 +1,64 @@
+"""Fit the confidence calibration of an exported model on TRAINING-range synthetic pairs.
+
+    python export/calibrate.py --model-dir artifacts/diffreg-pc2pc-0.2.0          # -> <model-dir>/calibration.json
+
+Runs the service pipeline (NumPy + onnxruntime, exactly what a request runs, default hypotheses) on pairs
+from scenes of the training seed range (models.data.synthetic.TRAIN_SEEDS, starting at --first-seed, past
+the scenes the network was trained on; never the held-out TEST_SEEDS), 20 % of them from two different
+scenes, labels each answer correct (RRE < 15 deg, RTE < 0.3 m) or not, and fits
+service.pipeline.trust.Calibration. bench/trust.py measures the result on held-out pairs.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from models.data.synthetic import TRAIN_SEEDS  # noqa: E402
+from models.data.trust_pairs import is_correct, trust_pairs  # noqa: E402
+from service.pipeline import RegistrationPipeline  # noqa: E402
+from service.pipeline.trust import Calibration, auroc, reliability  # noqa: E402
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--model-dir", type=Path, required=True)
+    ap.add_argument("--pairs", type=int, default=200)
+    ap.add_argument("--non-overlap", type=float, default=0.2)
+    ap.add_argument("--first-seed", type=int, default=50_000, help="first training-range scene seed used")
+    ap.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args()
+    from tqdm import tqdm
+    assert args.first_seed in TRAIN_SEEDS
+    pipe = RegistrationPipeline.load(args.model_dir, threads=args.threads)
+    pipe.calibration = None                                   # fit from the raw features
+    rng = np.random.default_rng(7)
+    pairs = trust_pairs(range(args.first_seed, TRAIN_SEEDS.stop), args.pairs, args.non_overlap, rng)
+    rows, labels = [], []
+    t0 = time.time()
+    for p in tqdm(pairs, desc="calibration pairs", unit="pair"):
+        r = pipe.register(p["src"], p["ref"], seed=0)
+        rows.append(r.trust_features)
+        labels.append(is_correct(r.transformation, p["gt"]))
+    meta = {"pairs": len(pairs), "non_overlapping": int(sum(not p["overlapping"] for p in pairs)),
+            "correct": int(sum(labels)), "first_scene_seed": args.first_seed,
+            "seed_range": "training (models.data.synthetic.TRAIN_SEEDS)", "model_version": pipe.manifest.version,
+            "command": "python export/calibrate.py " + " ".join(sys.argv[1:]), "fit_seconds": round(time.time() - t0)}
+    cal = Calibration.fit(rows, labels, meta)
+    conf = [cal.confidence(r) for r in rows]
+    ece, _ = reliability(conf, labels)
+    cal.meta["in_sample"] = {"auroc": auroc(conf, labels), "ece": ece}
+    cal.save(args.model_dir / "calibration.json")
+    print(json.dumps({"thresholds": cal.thresholds, **cal.meta}, indent=1))
+    print(f"wrote {args.model_dir / 'calibration.json'}")
+
+
+if __name__ == "__main__":
+    main()
