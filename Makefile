@@ -4,8 +4,8 @@ VENV    ?= .venv
 BIN     := $(VENV)/bin
 HOST    ?= 127.0.0.1
 PORT    ?= 8000
-MODEL   ?= artifacts/diffreg-pc2pc-0.1.0
-CKPT    ?= models/checkpoints/diffreg-pc2pc-0.1.0.pt
+MODEL   ?= artifacts/diffreg-pc2pc-0.2.0
+CKPT    ?= models/checkpoints/diffreg-pc2pc-0.2.0.pt
 
 .PHONY: serve test test-all train export bench golden install-service install-dev system-deps clean
 
@@ -25,7 +25,7 @@ serve: install-service            ## serve the committed model on 127.0.0.1:8000
 system-deps:                      ## nginx + docker-compose for the deployment tests (Debian, as root)
 	@if ! command -v nginx >/dev/null 2>&1 && [ ! -x /usr/sbin/nginx ] || ! command -v docker-compose >/dev/null 2>&1; then \
 	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
-	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq nginx docker-compose >/dev/null; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq nginx docker-compose chromium >/dev/null; \
 	  else echo "note: nginx/docker-compose missing and not root: those deployment tests will skip"; fi; \
 	fi
 
@@ -35,20 +35,27 @@ test: install-dev system-deps     ## the CI test command (everything but @slow)
 test-all: install-dev
 	$(BIN)/python -m pytest -q
 
-train: install-dev                ## regenerate data, train the committed model (about 75 min on 2 cores)
-	$(BIN)/python -m models.train
+train: install-dev                ## regenerate data, train the committed model (about 2 h on 2 cores), two phases:
+	$(BIN)/python -m models.train --name pc2pc --steps 6000 --out runs/pc2pc
+	$(BIN)/python -m models.train --name pc2pc-ft --init runs/pc2pc/last.pt --steps 9000 --lr 6e-4 --val-every 3000
 
-export: install-dev               ## checkpoint -> ONNX graphs + manifest (with parity check)
+export: install-dev               ## checkpoint -> ONNX graphs + manifest (with parity check) + calibration
 	$(BIN)/python export/export_onnx.py --checkpoint $(CKPT) --out $(MODEL) \
 	  --set pose.ransac_iterations=50000 --set pose.min_confidence=0.0
+	$(BIN)/python export/calibrate.py --model-dir $(MODEL)
 
 golden: install-dev               ## regenerate the tiny golden test artifacts (review the diff like code)
 	$(BIN)/python export/export_onnx.py --tiny-random --out tests/golden/tiny
 	$(BIN)/python tests/golden/make_cases.py
 
-bench: install-dev                ## bench/rigid.py -> bench/results/rigid.json + png (needs open3d)
+bench: install-dev                ## every benchmark -> bench/results/*.json + png, then the README tables
 	$(BIN)/pip install -q -e '.[bench]'
 	$(BIN)/python bench/rigid.py
+	$(BIN)/python bench/steps.py
+	$(BIN)/python bench/scaling.py
+	$(BIN)/python bench/trust.py
+	$(BIN)/python bench/load.py
+	$(BIN)/python bench/report.py
 
 clean:
 	rm -rf $(VENV) runs cache .pytest_cache

@@ -1,6 +1,6 @@
 """Write the benchmark tables into README.md from the committed bench/results/*.json (between markers).
 
-    python bench/report.py      # after bench/rigid.py; README numbers come only from here
+    python bench/report.py      # after the bench scripts; README numbers come only from here
 """
 from __future__ import annotations
 
@@ -34,6 +34,74 @@ def rigid_table(res: dict) -> str:
     return "\n".join(rows)
 
 
+def steps_table(res: dict) -> str:
+    table = res["results"]
+    splits = list(next(iter(table.values()))["splits"])
+    rows = ["| K (hypotheses) | S (DDIM steps) | " + " | ".join(f"recall {s}" for s in splits) + " | median time (s) |",
+            "|---|---|" + "---|" * len(splits) + "---|"]
+    for v in sorted(table.values(), key=lambda v: (v["num_hypotheses"], v["num_steps"])):
+        t = max(v["splits"][s]["median_time_s"] for s in splits)
+        rows.append(f"| {v['num_hypotheses']} | {v['num_steps']} | " +
+                    " | ".join(f"{100 * v['splits'][s]['recall']:.0f} %" for s in splits) + f" | {t:.2f} |")
+    m = res["meta"]
+    rows += ["", f"`{m['command']}` — model {m['model']} {m['version']}, pairs {m['pairs']}, {m['machine']}, "
+             f"{m['ort_threads']} ORT threads; time is the slowest split's median."]
+    return "\n".join(rows)
+
+
+def scaling_table(res: dict) -> str:
+    rows = ["| points per cloud | upload (MB/cloud) | parse | preprocess | backbone | denoise | pose | refine | "
+            "total (s) | peak RSS (MB) | RRE (°) |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in res["rows"]:
+        t = r["timings_ms"]
+        rows.append(f"| {r['points_per_cloud']:,} | {r['upload_mb_per_cloud']} | " +
+                    " | ".join(f"{t.get(k, 0) / 1000:.2f}" for k in ("parse", "preprocess", "backbone", "denoise",
+                                                                      "pose", "refine")) +
+                    f" | {r['total_ms_with_parse'] / 1000:.2f} | {r['peak_rss_mb']:.0f} | {r['rre_deg']:.2f} |")
+    m = res["meta"]
+    rows += ["", f"`{m['command']}` — {res['rows'][0]['data']}, resampled; {m['machine']}, {m['ort_threads']} ORT "
+             "threads; stage times in seconds, one fresh process per size."]
+    return "\n".join(rows)
+
+
+def trust_table(res: dict) -> str:
+    s = res["summary"]
+    o = s.get("open3d", {})
+    rows = ["| measure | value |", "|---|---|",
+            f"| held-out pairs (non-overlapping) | {s['pairs']} ({s['non_overlapping']}) |",
+            f"| diffreg correct | {s['diffreg_correct']} |",
+            f"| AUROC of `confidence` | {s['auroc_confidence']:.3f} |",
+            f"| AUROC of diffreg `fitness` | {s['auroc_diffreg_fitness']:.3f} |"]
+    if o:
+        rows += [f"| AUROC of Open3D `fitness` (its own answers, {o['correct']} correct) | {o['auroc_fitness']:.3f} |",
+                 f"| AUROC of Open3D −`inlier_rmse` | {o['auroc_neg_inlier_rmse']:.3f} |"]
+    fr_n, fr_c = s["failed_rate_non_overlapping"], s["failed_rate_correct"]
+    rows += [f"| expected calibration error (10 bins) | {s['ece_10_bins']:.3f} |",
+             f"| non-overlapping pairs marked `failed` | {fmt(None if fr_n is None else 100 * fr_n, '.1f')} % |",
+             f"| correct answers marked `failed` | {fmt(None if fr_c is None else 100 * fr_c, '.1f')} % |",
+             f"| status counts | {s['status_counts']} |",
+             "", f"`{res['meta']['command']}` — model {res['meta']['model']} {res['meta']['version']}; calibration "
+             f"fit on {res['meta']['calibration'].get('pairs')} training-range pairs (thresholds {s['thresholds']})."]
+    return "\n".join(rows)
+
+
+def load_table(res: dict) -> str:
+    st, a, r = res["setup"], res["admitted_latency_s"], res["rejected_latency_s"]
+    rss = res["rss_mb"]
+    rows = ["| measure | value |", "|---|---|",
+            f"| clients / limit (workers + queue) | {st['clients']} / {st['max_concurrency']} + {st['max_queue']} |",
+            f"| answered (200) | {st['requests_answered']} in {st['wall_s']} s |",
+            f"| status counts | {res['status_counts']} |",
+            f"| admitted latency p50 / p90 / p99 (s) | {a['p50']:.2f} / {a['p90']:.2f} / {a['p99']:.2f} |",
+            f"| p99 / p50 | {res['p99_over_p50']:.2f} |",
+            f"| rejected (429/503) latency p50 / p99 (s) | {fmt(r['p50'], '.3f')} / {fmt(r['p99'], '.3f')} |",
+            f"| server RSS first 10 % / last 10 % / max (MB) | {rss['first_10pct_mean']:.0f} / "
+            f"{rss['last_10pct_mean']:.0f} / {rss['max']:.0f} |",
+            f"| 5xx other than 503 | {res['server_5xx_other_than_503']} |",
+            "", f"`{st['command']}` — model `{st['model_dir']}`, {st['machine']}, {st['ort_threads']} ORT thread."]
+    return "\n".join(rows)
+
+
 def replace(text: str, key: str, body: str) -> str:
     pat = re.compile(rf"(<!-- bench:{key} -->\n).*?(\n<!-- /bench:{key} -->)", re.S)
     if not pat.search(text):
@@ -44,9 +112,11 @@ def replace(text: str, key: str, body: str) -> str:
 def main() -> None:
     readme = ROOT / "README.md"
     text = readme.read_text()
-    rigid = ROOT / "bench" / "results" / "rigid.json"
-    if rigid.exists():
-        text = replace(text, "rigid", rigid_table(json.loads(rigid.read_text())))
+    for key, fn in (("rigid", rigid_table), ("steps", steps_table), ("scaling", scaling_table),
+                    ("trust", trust_table), ("load", load_table)):
+        path = ROOT / "bench" / "results" / f"{key}.json"
+        if path.exists():
+            text = replace(text, key, fn(json.loads(path.read_text())))
     readme.write_text(text)
     print(f"updated {readme}")
 

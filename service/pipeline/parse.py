@@ -1311,7 +1311,7 @@ def _parse_las(buf: bytes | bytearray, ctx: _Ctx) -> np.ndarray:
         )
     compressed = _las_compressed(pf_id)
     if compressed:
-        pass  # TEMP
+        _laz_check_chunk_table(buf, offset, count, ctx)
     elif total < offset + count * rec_len:
         avail = total - offset
         raise ctx.bad(
@@ -1365,7 +1365,9 @@ def _parse_las(buf: bytes | bytearray, ctx: _Ctx) -> np.ndarray:
             f"({_short(str(exc) or type(exc).__name__, 200)})"
         ) from None
     if done < count:
-        raise ctx.bad(f"the {ctx.fmt} header declares {count} points but the data holds only {done} (truncated upload?)")
+        raise ctx.bad(
+            f"the {ctx.fmt} header declares {count} points but the data holds only {done} (truncated upload?)"
+        )
     xyz = ints.astype(np.float64)
     xyz *= scales
     xyz += offsets
@@ -1490,7 +1492,8 @@ def _cloud_array(points: object, field: str) -> np.ndarray:
     try:
         arr = np.asarray(points, dtype=np.float64)
     except (TypeError, ValueError) as exc:
-        raise BadInput(f"{field}: expected an (N, 3) array of coordinates ({_short(str(exc), 120)})", field=field) from None
+        msg = f"{field}: expected an (N, 3) array of coordinates ({_short(str(exc), 120)})"
+        raise BadInput(msg, field=field) from None
     if arr.ndim != 2 or arr.shape[1] != 3:
         raise BadInput(f"{field}: expected an (N, 3) array of coordinates, got shape {arr.shape}", field=field)
     if not np.isfinite(arr).all():

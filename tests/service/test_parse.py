@@ -1,16 +1,22 @@
 """Tests for service.pipeline.parse: every format and variant, every malformed case, and a mutation fuzz loop.
 
-All fixture files are generated here (numpy / struct); nothing large is committed.
+All fixture files are generated here (numpy / struct / laspy), except three small LAS/LAZ files in
+tests/data/parse, written by tests/data/parse/make_files.py (one of them byte by byte from the LAS spec).
 """
 from __future__ import annotations
 
 import gzip
+import importlib.util
 import io
 import random
 import struct
+import subprocess
+import sys
 import zipfile
 import zlib
+from pathlib import Path
 
+import laspy
 import numpy as np
 import pytest
 
@@ -18,9 +24,15 @@ from service.errors import BadInput, DiffRegError, TooFewPoints, TooLarge, Unsup
 from service.pipeline import parse as parse_mod
 from service.pipeline.parse import (
     SUPPORTED_FORMATS,
+    UNITS,
+    apply_units,
+    check_geometry,
+    estimate_spacing,
+    is_planar,
     lzf_decompress,
     parse_cloud,
     parse_points_json,
+    scale_warning,
     sniff_format,
 )
 
@@ -703,7 +715,9 @@ def test_empty_garbage_and_unsupported():
     raises(BadInput, b"", "a.ply", match="empty")
     garbage = bytes(np.random.default_rng(5).integers(0, 256, 4096).astype("u1"))
     raises(UnsupportedFormat, garbage, None, match="could not detect")
-    raises(UnsupportedFormat, garbage, "a.las", match="'.las'")
+    raises(UnsupportedFormat, garbage, "a.e57", match="'.e57'")
+    raises(BadInput, garbage, "a.las", match="'LASF' signature")  # extension says LAS: the LAS parser explains
+    raises(BadInput, garbage, "a.laz", match="'LASF' signature")
     raises(BadInput, garbage, "a.ply", match="PLY")  # extension says PLY: the PLY parser explains
     raises(BadInput, garbage, "a.npy", match="NPY")
     raises(BadInput, garbage, "a.npz", match="zip")
@@ -720,6 +734,8 @@ def test_too_few_points_every_format():
         (xyz_text(p), "a.xyz"),
         (npy_bytes(p), "a.npy"),
         (npz_bytes(points=p), "a.npz"),
+        (write_las(_las_recs(2)), "a.las"),
+        (write_las(_las_recs(2), compress=True), "a.laz"),
     ]
     for data, name in cases:
         e = raises(TooFewPoints, data, name, match="at least 3")
@@ -753,6 +769,205 @@ def test_safety_net_converts_internal_errors(monkeypatch):
     monkeypatch.setattr(parse_mod, "_parse_text", boom)
     with pytest.raises(BadInput, match="internal bug"):
         parse_cloud(b"1 2 3\n4 5 6\n7 8 9\n", "a.xyz")
+
+
+# ------------------------------------------------------------------------------------------------------------
+# LAS / LAZ
+# ------------------------------------------------------------------------------------------------------------
+
+LAS_OFFSETS = np.array([500000.0, 4000000.0, 100.0])
+LAS_SCALES = np.array([0.001, 0.001, 0.001])
+DATA = Path(__file__).resolve().parents[1] / "data" / "parse"
+
+
+def _las_recs(n: int, seed: int = 7) -> np.ndarray:
+    """Integer X/Y/Z records: +-50 m around the offsets at 1 mm resolution."""
+    return np.random.default_rng(seed).integers(-50_000, 50_001, size=(n, 3)).astype(np.int32)
+
+
+def _las_xyz(recs: np.ndarray, scales=LAS_SCALES, offsets=LAS_OFFSETS) -> np.ndarray:
+    return recs.astype(np.float64) * scales + offsets
+
+
+def write_las(recs: np.ndarray, point_format: int = 3, version: str = "1.2", *, compress: bool = False,
+              extra: bool = False, scales=LAS_SCALES, offsets=LAS_OFFSETS) -> bytes:  # fmt: skip
+    """A LAS/LAZ file written by laspy (lazrs backend) holding the integer records ``recs``."""
+    header = laspy.LasHeader(point_format=point_format, version=version)
+    if extra:
+        header.add_extra_dim(laspy.ExtraBytesParams(name="range", type=np.float32))
+    header.offsets, header.scales = np.asarray(offsets, dtype=float), np.asarray(scales, dtype=float)
+    las = laspy.LasData(header)
+    las.X, las.Y, las.Z = recs[:, 0], recs[:, 1], recs[:, 2]
+    buf = io.BytesIO()
+    las.write(buf, do_compress=compress, laz_backend=laspy.LazBackend.Lazrs if compress else None)
+    return buf.getvalue()
+
+
+def _patch(data: bytes, offset: int, fmt: str, *values) -> bytes:
+    b = bytearray(data)
+    struct.pack_into(fmt, b, offset, *values)
+    return bytes(b)
+
+
+@pytest.mark.parametrize("compress", [False, True], ids=["las", "laz"])
+@pytest.mark.parametrize(
+    "point_format,version,extra",
+    [(0, "1.2", False), (3, "1.2", False), (1, "1.3", False), (6, "1.4", False), (7, "1.4", True), (8, "1.4", False)],
+)
+def test_las_round_trip_georeferenced(point_format, version, extra, compress, no_safety_net):
+    recs = _las_recs(500)
+    data = write_las(recs, point_format, version, compress=compress, extra=extra)
+    out = parse_cloud(data, "scan.laz" if compress else "scan.las")
+    expected = _las_xyz(recs)
+    assert out.dtype == np.float64 and out.shape == (500, 3) and out.flags.c_contiguous
+    assert np.abs(out - expected).max() < 1e-6  # float32 would be off by up to 0.25 m at y = 4e6
+    assert np.abs(out - laspy.read(io.BytesIO(data)).xyz).max() < 1e-6
+    assert out[:, 0].min() > 499_000 and out[:, 1].min() > 3_999_000
+
+
+def test_las_full_int32_range_and_scales(no_safety_net):
+    """Records at the int32 extremes with a coarse z scale: x, y, z stay exact to 1e-6 in float64."""
+    recs = np.array([[2**31 - 1, -(2**31), 1], [-(2**31), 2**31 - 1, -1], [0, 0, 0], [1, 2, 3]], dtype=np.int32)
+    scales = np.array([0.001, 0.0001, 0.01])
+    for compress in (False, True):
+        out = parse_cloud(write_las(recs, compress=compress, scales=scales), None)
+        assert np.abs(out - _las_xyz(recs, scales)).max() < 1e-6
+
+
+def test_las_committed_fixtures(no_safety_net):
+    spec = importlib.util.spec_from_file_location("parse_make_files", DATA / "make_files.py")
+    mk = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mk)
+    # the spec-built file is reproducible byte for byte: the committed copy is what the script writes
+    assert (DATA / "spec_pf0_v12.las").read_bytes() == mk.spec_las_bytes()
+    for name, fmt in [("spec_pf0_v12.las", "las"), ("laspy_pf3_v12.laz", "laz"), ("laspy_pf6_v14.laz", "laz")]:
+        data = (DATA / name).read_bytes()
+        assert sniff_format(data, None) == fmt
+        out = parse_cloud(data, None)
+        assert out.dtype == np.float64
+        assert np.abs(out - mk.expected_xyz(name)).max() < 1e-6, name
+    spec_xyz = parse_cloud((DATA / "spec_pf0_v12.las").read_bytes(), "x.las")
+    assert spec_xyz[2, 0] == 500000 + (2**31 - 1) * 0.001 and spec_xyz[6, 2] == 100 + -(2**31) * 0.01
+
+
+def test_las_detected_by_content(no_safety_net):
+    recs = _las_recs(40)
+    las, laz = write_las(recs), write_las(recs, compress=True)
+    assert sniff_format(las, None) == "las" and sniff_format(laz, None) == "laz"
+    assert sniff_format(las, "wrong.xyz") == "las"  # magic wins over the extension
+    assert sniff_format(laz, "scan.las") == "laz"
+    assert sniff_format(gzip.compress(laz), "scan.laz.gz") == "laz"
+    for data, name in [(las, None), (las, "wrong.ply"), (laz, "upload.bin"), (laz, "scan.las"),
+                       (gzip.compress(las), "scan.las.gz")]:  # fmt: skip
+        assert np.abs(parse_cloud(data, name) - _las_xyz(recs)).max() < 1e-6, name
+    assert {"las", "laz"} <= set(SUPPORTED_FORMATS)
+
+
+def test_las_truncated(no_safety_net):
+    recs = _las_recs(300)
+    for compress in (False, True):
+        data = write_las(recs, 6, "1.4", compress=compress)
+        offset = struct.unpack_from("<I", data, 96)[0]
+        n = len(data)
+        for cut in [4, 100, 226, 300, offset - 1, offset + 3, offset + 20, n // 2, n - 7, n - 1]:
+            e = raises(BadInput, data[:cut], "a.laz" if compress else "a.las")
+            assert e.detail.startswith("cloud: ") and ("truncated" in e.detail or "corrupt" in e.detail), (cut, e)
+    data = write_las(recs)
+    raises(BadInput, data[:-20], "a.las", match="i.e. 299 complete points")
+    raises(BadInput, data[:120], "a.las", match="header is truncated")
+
+
+def test_las_point_count_over_limit_before_reading(monkeypatch):
+    recs = _las_recs(1000)
+    for compress in (False, True):
+        e = raises(TooLarge, write_las(recs, compress=compress), None, max_points=999)
+        assert "declares 1000 points" in e.detail and "999" in e.detail
+    assert parse_cloud(write_las(recs), None, max_points=1000).shape == (1000, 3)
+    # a header that declares 10^9 points (legacy count) or 2^40 (LAS 1.4 64-bit count) in a small upload:
+    # TooLarge from the header, before laspy is even called
+    monkeypatch.setattr(laspy, "LasReader", lambda *a, **k: pytest.fail("laspy must not read this upload"))
+    raises(TooLarge, _patch(write_las(recs), 107, "<I", 10**9), None)
+    raises(TooLarge, _patch(write_las(recs, 6, "1.4", compress=True), 247, "<Q", 2**40), None, match=str(2**40))
+
+
+def test_las_corrupt_headers(no_safety_net):
+    data = write_las(_las_recs(50))
+    for patched, exc, match in [
+        (_patch(data, 100, "<I", 0xFFFFFFFF), BadInput, "variable-length records"),  # laspy would loop 4e9 times
+        (_patch(data, 94, "<H", 100), BadInput, "header size of 100"),
+        (_patch(data, 96, "<I", len(data) + 10), BadInput, "outside the upload"),
+        (_patch(data, 131, "<d", 0.0), BadInput, "scale factors"),
+        (_patch(data, 155, "<d", float("nan")), BadInput, "offsets"),
+        (_patch(data, 24, "<BB", 2, 0), UnsupportedFormat, "LAS version 2.0"),
+        (_patch(data, 104, "<B", 77), BadInput, "corrupt LAS header"),  # no point format 77
+        (_patch(data, 105, "<H", 5), BadInput, "corrupt LAS header"),  # record shorter than the format's
+        (_patch(data, 104, "<B", 0x83), BadInput, "no LASzip VLR"),  # compressed flag without the VLR
+    ]:
+        raises(exc, patched, "a.las", match=match)
+
+
+def test_laz_corrupt_chunk_table_and_vlr(no_safety_net):
+    data = write_las(_las_recs(50), compress=True)
+    offset = struct.unpack_from("<I", data, 96)[0]
+    table = struct.unpack_from("<q", data, offset)[0]
+    # counts small enough that lazrs would survive them if the pre-check regressed (2^32 - 1 chunks abort
+    # the process: that case runs in a child, below)
+    raises(BadInput, _patch(data, table + 4, "<I", 1000), "a.laz", match="declares 1000 chunks for 50 points")
+    at_end = _patch(data, offset, "<q", -1) + struct.pack("<q", table)  # streaming writers: offset at the end
+    assert np.array_equal(parse_cloud(at_end, "a.laz"), parse_cloud(data, "a.laz"))
+    raises(BadInput, _patch(at_end, table + 4, "<I", 51), "a.laz", match="declares 51 chunks")
+    vlr = data.index(b"laszip encoded") - 2 + 54  # record data of the LASzip VLR
+    raises(BadInput, _patch(data, vlr + 36, "<H", 999), "a.laz", match="LASzip VLR describes")  # item size
+    e = raises(BadInput, _patch(data, vlr + 38, "<H", 9), "a.laz")  # unknown item compression version
+    assert "LAZ" in e.detail
+    garbage = bytearray(data)
+    garbage[offset + 8 : table] = bytes(np.random.default_rng(3).integers(0, 256, table - offset - 8).astype("u1"))
+    try:
+        out = parse_cloud(bytes(garbage), "a.laz")
+        assert out.shape == (50, 3) and np.isfinite(out).all()  # garbage may decode to garbage points
+    except BadInput as exc:
+        assert exc.detail.startswith("cloud: ")
+
+
+def test_laz_huge_chunk_table_does_not_abort_the_process():
+    """lazrs aborts the process (not an exception) on a chunk table of 2^32 - 1 chunks; the pre-check must
+    catch it.  Run in a child so that a regression fails this test instead of killing the test session."""
+    data = write_las(_las_recs(50), compress=True)
+    offset = struct.unpack_from("<I", data, 96)[0]
+    table = struct.unpack_from("<q", data, offset)[0]
+    bad = _patch(data, table + 4, "<I", 0xFFFFFFFF)
+    code = (
+        "import sys\n"
+        "from service.errors import BadInput\n"
+        "from service.pipeline.parse import parse_cloud\n"
+        "try:\n"
+        "    parse_cloud(sys.stdin.buffer.read(), 'a.laz')\n"
+        "except BadInput as e:\n"
+        "    print('BadInput', e.detail)\n"
+    )
+    root = Path(__file__).resolve().parents[2]
+    proc = subprocess.run([sys.executable, "-c", code], input=bad, capture_output=True, cwd=root, timeout=120,
+                          env={"PYTHONPATH": str(root), "OMP_NUM_THREADS": "1", "PATH": "/usr/bin:/bin"})  # fmt: skip
+    assert proc.returncode == 0, proc.stderr.decode(errors="replace")[-2000:]
+    assert proc.stdout.decode().startswith("BadInput cloud:"), proc.stdout
+
+
+def test_las_empty_and_too_few(no_safety_net):
+    for compress in (False, True):
+        empty = write_las(_las_recs(0), compress=compress)
+        assert parse_cloud(empty, None, min_points=0).shape == (0, 3)
+        raises(TooFewPoints, empty, None, match="0 valid points")
+
+
+def test_las_without_laspy(monkeypatch):
+    monkeypatch.setitem(sys.modules, "laspy", None)  # import laspy -> ImportError
+    raises(UnsupportedFormat, write_las(_las_recs(10)), "a.las", match="laspy")
+
+
+def test_las_no_warnings_or_errors_logged_for_valid_files(caplog, no_safety_net):
+    with caplog.at_level("WARNING"):
+        parse_cloud(write_las(_las_recs(100), 7, "1.4", compress=True, extra=True), None)
+    assert not caplog.records, [r.getMessage() for r in caplog.records]
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -810,6 +1025,10 @@ def _fuzz_corpus() -> dict[str, tuple[bytes, str | None]]:
         "npy_struct": (npy_bytes(np.zeros(24, dtype=[("x", "f4"), ("y", "f4"), ("z", "f4")])), None),
         "npz": (npz_bytes(True, points=p, other=p), "a.npz"),
         "gzip_ply": (gzip.compress(write_ply(xyz_props(p))), "a.ply.gz"),
+        "las": (write_las(_las_recs(24), 3, "1.2"), "a.las"),
+        "las14": (write_las(_las_recs(24), 6, "1.4", extra=True), None),
+        "laz": (write_las(_las_recs(24), 3, "1.2", compress=True), "a.laz"),
+        "laz14": (write_las(_las_recs(24), 7, "1.4", compress=True), None),
     }
 
 
@@ -892,3 +1111,157 @@ def test_fuzz_header_tokens(name, no_safety_net):
             assert isinstance(exc, (BadInput, TooLarge)) and exc.detail.startswith("cloud: ")
         else:
             assert out.dtype == np.float64 and out.shape[1] == 3 and np.isfinite(out).all()
+
+
+# ------------------------------------------------------------------------------------------------------------
+# units, degenerate geometry, point spacing
+# ------------------------------------------------------------------------------------------------------------
+
+
+def _box(n: int = 2000, size=(4.0, 3.0, 2.5), seed: int = 0) -> np.ndarray:
+    return np.random.default_rng(seed).uniform(0, 1, (n, 3)) * np.array(size)
+
+
+def test_apply_units():
+    p = _box(100) * 1000  # millimetres
+    before = p.copy()
+    m = apply_units(p, "mm")
+    assert m.dtype == np.float64 and m is not p and np.array_equal(p, before)  # the input is not modified
+    assert np.allclose(m, before / 1000, rtol=1e-15, atol=0)
+    assert np.allclose(apply_units(p, "cm"), before / 100, rtol=1e-15, atol=0)
+    same = apply_units(p, "m")
+    assert np.array_equal(same, p) and same is not p
+    assert np.allclose(apply_units(p, " MM "), m) and np.allclose(apply_units(p, "Cm"), before / 100)
+    assert np.array_equal(apply_units(p.astype("f4"), "m"), p.astype("f4").astype("f8"))
+    assert apply_units(np.empty((0, 3)), "cm").shape == (0, 3)
+    assert UNITS == ("m", "cm", "mm")
+
+
+@pytest.mark.parametrize("units", ["km", "in", "", "metres", "MM2", None, 3, b"mm"])
+def test_apply_units_rejects_unknown(units):
+    with pytest.raises(BadInput) as ei:
+        apply_units(_box(5), units)  # type: ignore[arg-type]
+    assert type(ei.value) is BadInput and ei.value.field == "units"
+    assert ei.value.detail.startswith("units: ") and "allowed values: m, cm, mm" in ei.value.detail
+    with pytest.raises(BadInput, match="source_units"):
+        apply_units(_box(5), "ft", field="source_units")
+
+
+def test_apply_units_rejects_bad_arrays():
+    for bad in (np.zeros((4, 2)), np.zeros(3), [[1, 2, float("nan")]], [["a", "b", "c"]]):
+        with pytest.raises(BadInput):
+            apply_units(bad, "m")
+
+
+def test_scale_warning():
+    room = _box()  # 4 x 3 x 2.5 m
+    assert scale_warning(room) is None
+    assert scale_warning(room + [500000.0, 4000000.0, 100.0]) is None  # position does not matter, extent does
+    w = scale_warning(room * 1000)  # millimetres given as metres: a 5.6 km room
+    assert w is not None and "'mm'" in w and "'cm'" in w and "5587 m" in w and "(5.587 m across)" in w
+    w = scale_warning(room / 1000)  # metres declared as millimetres: 5.6 mm across
+    assert w is not None and "only" in w and "'m'" in w
+    assert scale_warning(room / 100) is None  # 5.6 cm: small but plausible
+    assert scale_warning(np.empty((0, 3))) is None
+    assert scale_warning(room, max_m=5.0) is not None and scale_warning(room, min_m=10.0) is not None
+    assert scale_warning(np.array([[0.0, 0, 0], [499.0, 0, 0]])) is None
+    assert scale_warning(np.array([[0.0, 0, 0], [501.0, 0, 0]])) is not None
+
+
+def test_check_geometry_identical_points():
+    same = np.tile([500000.0, 4000000.0, 100.0], (1000, 1))
+    with pytest.raises(BadInput) as ei:
+        check_geometry(same, "source")
+    e = ei.value
+    assert type(e) is BadInput and e.field == "source" and e.detail.startswith("source: ")
+    assert "all 1000 points are identical" in e.detail
+    jitter = np.zeros((50, 3)) + np.random.default_rng(0).uniform(0, 4e-10, (50, 3))  # within 1e-9 m
+    with pytest.raises(BadInput, match="identical"):
+        check_geometry(jitter, "target")
+    with pytest.raises(BadInput, match="identical"):
+        check_geometry(np.zeros((1, 3)), "target")
+    with pytest.raises(BadInput, match="no points"):
+        check_geometry(np.empty((0, 3)), "target")
+
+
+def test_check_geometry_colinear():
+    rng = np.random.default_rng(1)
+    t = rng.uniform(-5, 5, 2000)
+    direction = np.array([0.6, -0.48, 0.64])
+    line = t[:, None] * direction + np.array([500000.0, 4000000.0, 100.0])
+    noisy = line + rng.normal(0, 1e-9, line.shape)
+    for pts in (line, noisy, np.array([[0.0, 0, 0], [1.0, 2, 3]])):
+        with pytest.raises(BadInput) as ei:
+            check_geometry(pts, "source")
+        assert "colinear" in ei.value.detail and ei.value.detail.startswith("source: "), ei.value.detail
+    # a thin but real pole (1 cm of scatter across 10 m) is still registrable
+    check_geometry(line + rng.normal(0, 0.01, line.shape), "source")
+
+
+def test_check_geometry_accepts_planes_and_volumes():
+    rng = np.random.default_rng(2)
+    floor = np.c_[rng.uniform(0, 5, (3000, 2)), np.zeros(3000)]
+    check_geometry(floor, "source")  # coplanar: legitimate, returns None
+    assert check_geometry(_box(), "source") is None
+    assert check_geometry(_box() + [500000.0, 4000000.0, 100.0], "source") is None
+    with pytest.raises(BadInput, match="NaN"):
+        check_geometry(np.array([[0.0, 0, 0], [1, 2, np.inf], [3, 1, 2]]), "source")
+
+
+def test_is_planar():
+    rng = np.random.default_rng(3)
+    floor = np.c_[rng.uniform(0, 5, (3000, 2)), np.zeros(3000)]
+    assert is_planar(floor)
+    # a tilted wall far from the origin, with 5 mm of scanner noise
+    u, v = rng.uniform(0, 3, 3000), rng.uniform(0, 2.5, 3000)
+    normal = np.array([1.0, 1.0, 0.0]) / np.sqrt(2)
+    wall = u[:, None] * [0.0, 0.0, 1.0] + v[:, None] * [1 / np.sqrt(2), -1 / np.sqrt(2), 0.0]
+    wall += rng.normal(0, 0.005, 3000)[:, None] * normal + [500000.0, 4000000.0, 100.0]
+    assert is_planar(wall)
+    assert not is_planar(_box())
+    table = np.vstack([floor[:2000], _box(1000, (1.0, 1.0, 0.4))])  # objects on a floor
+    assert not is_planar(table)
+    assert is_planar(np.tile([1.0, 2.0, 3.0], (10, 1)))  # degenerate clouds lie in a plane too
+    assert is_planar(np.linspace(0, 1, 30)[:, None] * [1.0, 2.0, 3.0])
+    assert is_planar(np.array([[0.0, 0, 0], [1, 1, 1]]))
+    rough = floor + rng.normal(0, 0.02, floor.shape)  # 2 cm of noise on a 5 m floor: still a floor
+    assert is_planar(rough) and not is_planar(rough, ratio=1e-6)  # the threshold is a knob
+
+
+def _grid(spacing: float, shape=(25, 25, 25)) -> np.ndarray:
+    axes = [np.arange(k) * spacing for k in shape]
+    return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+
+
+@pytest.mark.parametrize("spacing", [0.01, 0.05, 0.5])
+def test_estimate_spacing_regular_grid(spacing):
+    g = _grid(spacing)
+    est = estimate_spacing(g)
+    assert abs(est - spacing) <= 0.05 * spacing, est
+    # 1 % jitter: the median comes out ~2 % low (each point's nearest of 6 neighbours is the closest one)
+    jittered = g + np.random.default_rng(4).normal(0, 0.01 * spacing, g.shape)
+    assert abs(estimate_spacing(jittered) - spacing) <= 0.05 * spacing
+    flat = _grid(spacing, (120, 120, 1)) + [500000.0, 4000000.0, 100.0]  # georeferenced 2-D grid
+    assert abs(estimate_spacing(flat) - spacing) <= 0.05 * spacing
+
+
+def test_estimate_spacing_sampling_duplicates_and_errors():
+    g = _grid(0.1, (20, 20, 20))
+    rng = np.random.default_rng(5)
+    jit = g + rng.normal(0, 0.01, g.shape)
+    a, b = estimate_spacing(jit, sample=500, rng_seed=1), estimate_spacing(jit, sample=500, rng_seed=1)
+    assert a == b  # reproducible with a seed
+    assert estimate_spacing(jit, sample=10**6) == estimate_spacing(jit, sample=10**6, rng_seed=9)  # all points used
+    assert abs(estimate_spacing(jit, sample=50, rng_seed=None) - 0.1) < 0.03
+    # duplicates: every point stored three times (and a block of 5000 copies of one point) -> same spacing
+    dup = np.vstack([g, g, g, np.tile(g[:1], (5000, 1))])
+    assert abs(estimate_spacing(dup) - 0.1) <= 0.005
+    near = np.vstack([g, g + 1e-12])  # near-copies within 1e-9 m are duplicates too
+    assert abs(estimate_spacing(near) - 0.1) <= 0.005
+    for bad, match in [(np.zeros((1, 3)), "at least 2"), (np.zeros((100, 3)), "identical"),
+                       (np.empty((0, 3)), "at least 2")]:  # fmt: skip
+        with pytest.raises(BadInput, match=match):
+            estimate_spacing(bad)
+    for sample in (0, -1, True, 2.5):
+        with pytest.raises(BadInput, match="sample"):
+            estimate_spacing(g, sample=sample)  # type: ignore[arg-type]
