@@ -20,7 +20,7 @@ from service.execution import Busy, Cancelled, CancelToken, Executor
 from service.jobs import JobStore
 from service.metrics import Metrics
 from service.pipeline import RegistrationPipeline, RegistrationResult
-from service.pipeline.parse import parse_cloud, parse_points_json
+from service.pipeline.parse import apply_units, check_geometry, parse_cloud, parse_points_json, scale_warning
 from service.schemas import Problem, RegisterJSON, RegisterOptions, RegisterResponse, register_response
 from service.settings import Settings
 
@@ -164,6 +164,7 @@ _REGISTER_BODY = {"requestBody": {"required": True, "content": {
         "source": {"type": "string", "format": "binary"}, "target": {"type": "string", "format": "binary"},
         "num_steps": {"type": "integer", "minimum": 1, "maximum": 100}, "seed": {"type": "integer"},
         "voxel_size": {"type": "number"}, "refine": {"type": "boolean"},
+        "units": {"type": "string", "enum": ["m", "cm", "mm"]},
         "num_hypotheses": {"type": "integer", "minimum": 1, "maximum": 16},
         "timeout_ms": {"type": "integer", "minimum": 100},
         "return_steps": {"type": "boolean"}}}},
@@ -180,11 +181,21 @@ def _model_ref(pipeline: RegistrationPipeline) -> dict[str, str]:
 Call = Callable[[CancelToken], RegistrationResult]
 
 
-async def _prepare_call(request: Request) -> tuple[RegistrationPipeline, Call, RegisterOptions, float]:
-    """Parse and check the request: -> (pipeline, call(token), options, timeout in seconds)."""
+UNIT_M = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+
+
+async def _prepare_call(request: Request) -> tuple[RegistrationPipeline, Call, RegisterOptions, float, list[str]]:
+    """Parse and check the request: -> (pipeline, call(token), options, timeout in seconds, warnings)."""
     settings: Settings = request.app.state.settings
     pipeline = _pipeline(request)
     src, ref, opts = await _parse_request(request, settings)
+    src, ref = apply_units(src, opts.units), apply_units(ref, opts.units)
+    warnings = []
+    for name, pts in (("source", src), ("target", ref)):
+        check_geometry(pts, name)                                          # identical / colinear -> 422
+        w = scale_warning(pts)
+        if w:
+            warnings.append(f"{name}: {w}")
     if opts.num_steps is not None and opts.num_steps > settings.max_num_steps:
         raise BadInput(f"num_steps {opts.num_steps} exceeds the limit {settings.max_num_steps}")
     if opts.num_hypotheses is not None and opts.num_hypotheses > settings.max_hypotheses:
@@ -193,9 +204,14 @@ async def _prepare_call(request: Request) -> tuple[RegistrationPipeline, Call, R
     timeout_s = opts.timeout_ms / 1000.0 if opts.timeout_ms else settings.request_timeout_s
 
     def call(token: CancelToken) -> RegistrationResult:
-        return pipeline.register(src, ref, num_steps=opts.num_steps, seed=opts.seed, voxel_size=opts.voxel_size,
-                                 refine=opts.refine, num_hypotheses=k_hyp, progress=token.check)
-    return pipeline, call, opts, timeout_s
+        r = pipeline.register(src, ref, num_steps=opts.num_steps, seed=opts.seed, voxel_size=opts.voxel_size,
+                              refine=opts.refine, num_hypotheses=k_hyp, progress=token.check)
+        if opts.units != "m":                                              # translations back in the caller's units
+            f = UNIT_M[opts.units]
+            for t in [r.transformation, *r.step_transformations, *(h.transformation for h in r.hypotheses)]:
+                t[:3, 3] /= f
+        return r
+    return pipeline, call, opts, timeout_s, warnings
 
 
 def _record(request: Request, result: RegistrationResult) -> None:
@@ -211,7 +227,7 @@ async def register(request: Request) -> JSONResponse:
     ex: Executor = request.app.state.executor
     ex.admit()                      # 429 before reading a byte of the body: rejections stay cheap under load
     try:
-        pipeline, call, opts, timeout_s = await _prepare_call(request)
+        pipeline, call, opts, timeout_s, warnings = await _prepare_call(request)
     except BaseException:
         ex.withdraw()
         raise
@@ -221,14 +237,14 @@ async def register(request: Request) -> JSONResponse:
     _record(request, result)
     log.info("registered", extra={"request_id": rid, "timings_ms": result.timings_ms,
                                   "num_superpoints": result.num_superpoints})
-    return JSONResponse(register_response(result, _model_ref(pipeline), rid, opts.return_steps))
+    return JSONResponse(register_response(result, _model_ref(pipeline), rid, opts.return_steps, warnings))
 
 
 @router.post("/jobs", status_code=202, summary="Start an async registration (same body as /register)",
              responses={202: {"description": "accepted; poll the Location"}, **_REGISTER_RESPONSES},
              openapi_extra=_REGISTER_BODY)
 async def create_job(request: Request) -> JSONResponse:
-    pipeline, call, opts, _ = await _prepare_call(request)   # jobs have no deadline; DELETE cancels them
+    pipeline, call, opts, _, warnings = await _prepare_call(request)   # jobs: no deadline; DELETE cancels them
     store: JobStore = request.app.state.jobs
     ex: Executor = request.app.state.executor
     job = store.create()
@@ -240,7 +256,8 @@ async def create_job(request: Request) -> JSONResponse:
             job.status = "running"
             result = await ex.run(lambda: call(job.token), job.token, wait_forever=True)
             _record(request, result)
-            job.result, job.status = register_response(result, _model_ref(pipeline), rid, opts.return_steps), "succeeded"
+            job.result, job.status = register_response(result, _model_ref(pipeline), rid, opts.return_steps,
+                                                      warnings), "succeeded"
         except DiffRegError as e:
             job.status = "cancelled" if isinstance(e, Cancelled) else "failed"
             job.error = {"type": f"https://diffreg.dev/problems/{e.type_}", "title": e.title, "status": e.status,

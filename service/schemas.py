@@ -20,6 +20,8 @@ class RegisterOptions(BaseModel):
     voxel_size: float | None = Field(None, ge=0.005, le=0.5,
                                      description="m; fine grid for ICP and fitness (the network's grids are fixed)")
     refine: bool = Field(True, description="point-to-point ICP on the fine grid after RANSAC")
+    units: str = Field("m", pattern="^(m|cm|mm)$", description="units of the uploaded coordinates (m, cm, mm); "
+                       "the answer's translation is in the same units")
     return_steps: bool = Field(False, description="also return the pose read off x_t at every DDIM step")
     timeout_ms: int | None = Field(None, ge=100, le=3_600_000, description="deadline for this request; past it the "
                                    "work stops and the answer is 504 (default: DIFFREG_REQUEST_TIMEOUT_S)")
@@ -58,7 +60,10 @@ class RegisterResponse(BaseModel):
     num_superpoints: dict[str, int]
     num_steps: int
     seed: int
-    voxel_size: float
+    voxel_size: float = Field(..., description="m; fine grid for fitness and ICP (see voxel_size_source)")
+    voxel_size_source: str = Field(..., description="'request', or 'auto': max(trained 2.5 cm grid, the source's "
+                                   "median point spacing)")
+    warnings: list[str] = Field(default_factory=list, description="e.g. a scale that suggests wrong units")
     refined: bool
     hypotheses: list[HypothesisModel] = Field(..., description="one per DDIM chain, best first; "
                                               "`transformation` is the first one, refined")
@@ -88,14 +93,15 @@ class Problem(BaseModel):
 
 
 def register_response(result: "RegistrationResult", model: dict[str, str], request_id: str,
-                      return_steps: bool) -> dict[str, Any]:
+                      return_steps: bool, warnings: list[str] = ()) -> dict[str, Any]:  # type: ignore[assignment]
     """The JSON answer of /register, /jobs results and the CLI (one shape everywhere)."""
     return RegisterResponse(
         transformation=result.transformation.tolist(), fitness=result.fitness, inlier_rmse=result.inlier_rmse,
         inlier_ratio=result.inlier_ratio,
         correspondences=[[int(a), int(b), round(float(c), 6)] for a, b, c in result.correspondences],
         num_correspondences=len(result.correspondences), num_superpoints=result.num_superpoints,
-        num_steps=result.num_steps, seed=result.seed, voxel_size=result.voxel_size, refined=result.refined,
+        num_steps=result.num_steps, seed=result.seed, voxel_size=result.voxel_size,
+        voxel_size_source=result.voxel_size_source, warnings=list(warnings), refined=result.refined,
         hypotheses=[{"transformation": h.transformation.tolist(), "score": round(h.score, 6),
                      "inlier_ratio": round(h.inlier_ratio, 6), "num_inliers": h.num_inliers, "chain": h.chain}
                     for h in result.hypotheses],

@@ -20,6 +20,7 @@ from service.pipeline.hypotheses import Hypothesis, ambiguity, rank, support
 from service.pipeline.manifest import ModelManifest
 from service.pipeline.pose import (extract_correspondences, fitness_rmse, icp_point_to_point, make_transform,
                                    ransac_rigid)
+from service.pipeline.parse import estimate_spacing
 from service.pipeline.preprocess import CloudInputs, prepare_cloud
 from service.pipeline.sampler import sample
 from service.pipeline.trust import Calibration, trust_features
@@ -51,6 +52,7 @@ class RegistrationResult:
     num_steps: int
     seed: int
     voxel_size: float
+    voxel_size_source: str                      # "request" or "auto" (the trained grid or the scan's spacing)
     refined: bool
     num_superpoints: dict[str, int]
     step_transformations: list[NDArray[np.float64]]   # pose g_theta read off x_t at each DDIM step (best chain)
@@ -154,7 +156,11 @@ class RegistrationPipeline:
         schedule = DdimSchedule.from_manifest(self.manifest.data["schedule"], num_steps)
         feats = {"src_feats": bb["src_feats"], "ref_feats": bb["ref_feats"],
                  "src_points_c": src.points_c, "ref_points_c": ref.points_c}
-        vs = float(voxel_size or cfg["preprocess"]["voxel_size"])
+        if voxel_size:
+            vs, vs_source = float(voxel_size), "request"
+        else:   # automatic: the trained grid, or the scan's own spacing when it is sparser (fitness threshold 2 vs)
+            spacing = estimate_spacing(src_f, sample=2000, rng_seed=0, field="source")
+            vs, vs_source = max(float(cfg["preprocess"]["voxel_size"]), round(spacing, 4)), "auto"
         k_hyp = max(1, int(num_hypotheses))
         iters = max(MIN_RANSAC_PER_CHAIN, int(pose_cfg["ransac_iterations"]) // k_hyp)
         total_steps = k_hyp * schedule.num_steps
@@ -205,7 +211,7 @@ class RegistrationPipeline:
             correspondences=np.stack([np.asarray(src_idx, np.float64), np.asarray(ref_idx, np.float64), corr[:, 2]], 1)
             if len(corr) else np.zeros((0, 3)),
             inlier_ratio=best.inlier_ratio,
-            num_steps=schedule.num_steps, seed=seed, voxel_size=vs, refined=refine,
+            num_steps=schedule.num_steps, seed=seed, voxel_size=vs, voxel_size_source=vs_source, refined=refine,
             num_superpoints={"source": len(src.points_c), "target": len(ref.points_c)},
             step_transformations=[uncentre(w.astype(np.float64)) for w in best.warps],
             hypotheses=[HypothesisOut(uncentre(h.transform_c), h.score, h.inlier_ratio, h.num_inliers, h.chain)

@@ -185,3 +185,42 @@ def test_startup_fails_on_contract_mismatch(golden_dir, tmp_path):
     with pytest.raises(ModelContractError):
         for _ in make_client(d):
             pass
+
+
+def test_units_mm_gives_the_same_pose_in_mm(client, clouds):
+    src, ref = clouds
+    a = client.post("/register", json={"source": src.tolist(), "target": ref.tolist(), "seed": 1}).json()
+    b = client.post("/register", json={"source": (src * 1000).tolist(), "target": (ref * 1000).tolist(), "seed": 1,
+                                       "units": "mm"}).json()
+    ta, tb = np.array(a["transformation"]), np.array(b["transformation"])
+    np.testing.assert_allclose(tb[:3, :3], ta[:3, :3], atol=1e-6)
+    np.testing.assert_allclose(tb[:3, 3], ta[:3, 3] * 1000, atol=1e-3)
+    assert a["voxel_size_source"] == "auto" and a["warnings"] == []
+
+
+def test_bad_units_and_degenerate_clouds_are_422(client, clouds):
+    src, ref = clouds
+    body = is_problem(client.post("/register", json={"source": src.tolist(), "target": ref.tolist(), "units": "ft"}), 422)
+    assert "units" in body["detail"]
+    line = np.stack([np.linspace(0, 3, 500), np.zeros(500), np.zeros(500)], 1)
+    body = is_problem(client.post("/register", json={"source": line.tolist(), "target": ref.tolist()}), 422)
+    assert "source" in body["detail"] and "colinear" in body["detail"]
+    same = np.ones((500, 3))
+    body = is_problem(client.post("/register", json={"source": src.tolist(), "target": same.tolist()}), 422)
+    assert "target" in body["detail"]
+
+
+def test_scale_warning_when_metres_look_like_millimetres(client, clouds):
+    src, ref = clouds
+    body = client.post("/register", json={"source": (src * 1000).tolist(), "target": (ref * 1000).tolist()})
+    # 1000x too big: the network sees a nearly empty grid, so either a 422 naming the scale or a warning
+    if body.status_code == 200:
+        assert any("source" in w for w in body.json()["warnings"])
+    else:
+        is_problem(body, 422)
+
+
+def test_explicit_voxel_size_is_reported(client, clouds):
+    src, ref = clouds
+    b = client.post("/register", json={"source": src.tolist(), "target": ref.tolist(), "voxel_size": 0.04}).json()
+    assert b["voxel_size"] == 0.04 and b["voxel_size_source"] == "request"
