@@ -22,11 +22,12 @@ install-dev: $(BIN)/python
 serve: install-service            ## serve the committed model on 127.0.0.1:8000
 	DIFFREG_MODEL_DIR=$(MODEL) $(BIN)/python -m service --host $(HOST) --port $(PORT)
 
-system-deps:                      ## nginx + docker-compose for the deployment tests (Debian, as root)
-	@if ! command -v nginx >/dev/null 2>&1 && [ ! -x /usr/sbin/nginx ] || ! command -v docker-compose >/dev/null 2>&1; then \
+system-deps:                      ## nginx, docker-compose, chromium for the deployment and browser tests (Debian, root)
+	@if { ! command -v nginx >/dev/null 2>&1 && [ ! -x /usr/sbin/nginx ]; } || ! command -v docker-compose >/dev/null 2>&1 \
+	    || ! command -v chromium >/dev/null 2>&1; then \
 	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
 	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq nginx docker-compose chromium >/dev/null; \
-	  else echo "note: nginx/docker-compose missing and not root: those deployment tests will skip"; fi; \
+	  else echo "note: nginx/docker-compose/chromium missing and not root: those tests will skip"; fi; \
 	fi
 
 test: install-dev system-deps     ## the CI test command (everything but @slow)

@@ -21,7 +21,9 @@ from service.jobs import JobStore
 from service.metrics import Metrics
 from service.pipeline import RegistrationPipeline
 from service.routes import router
+from service.security import install_security
 from service.settings import Settings, get_settings
+from service.viewer import router as viewer_router, static as viewer_static
 
 log = logging.getLogger("diffreg")
 _RID = re.compile(r"^[A-Za-z0-9._-]{1,64}$")
@@ -84,6 +86,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                                   on_change=metrics.executor_changed)
     app.state.jobs = JobStore(settings.job_ttl_s, settings.max_jobs)
     app.include_router(router)
+    app.include_router(viewer_router)
+    app.mount("/static", viewer_static, name="static")
+
+    install_security(app, settings)   # API key / CORS: off unless DIFFREG_API_KEY / DIFFREG_CORS_ORIGINS
 
     @app.middleware("http")
     async def request_id(request: Request, call_next: Any) -> Any:

@@ -19,7 +19,7 @@ from service.errors import BadInput, DiffRegError, TooLarge
 from service.execution import Busy, Cancelled, CancelToken, Executor
 from service.jobs import JobStore
 from service.metrics import Metrics
-from service.pipeline import RegistrationPipeline, RegistrationResult
+from service.pipeline import Prior, RegistrationPipeline, RegistrationResult
 from service.pipeline.parse import apply_units, check_geometry, parse_cloud, parse_points_json, scale_warning
 from service.schemas import Problem, RegisterJSON, RegisterOptions, RegisterResponse, register_response
 from service.settings import Settings
@@ -126,7 +126,7 @@ async def _parse_request(request: Request, settings: Settings) -> tuple[np.ndarr
         if extra:
             raise BadInput(f"unknown file field(s) {sorted(extra)}; expected {list(_FORM_FILES)}")
         try:
-            opts = RegisterOptions.model_validate({k: (None if v == "" else v) for k, v in fields.items()})
+            opts = RegisterOptions.model_validate({k: _form_value(k, v) for k, v in fields.items()})
         except ValidationError as e:
             raise BadInput(_validation_detail(e)) from None
         clouds = []
@@ -135,6 +135,21 @@ async def _parse_request(request: Request, settings: Settings) -> tuple[np.ndarr
             clouds.append(await run_in_threadpool(parse_cloud, data, files[name].filename, field=name, **limits))
         return clouds[0], clouds[1], opts
     raise BadInput(f"unsupported Content-Type {ctype or '(none)'!r}; use multipart/form-data or application/json")
+
+
+_JSON_FIELDS = ("init", "gravity")
+
+
+def _form_value(key: str, value: str) -> Any:
+    """Form fields are strings; init and gravity are JSON arrays inside them."""
+    if value == "":
+        return None
+    if key in _JSON_FIELDS:
+        try:
+            return json.loads(value)
+        except ValueError:
+            raise BadInput(f"{key}: not a JSON array: {value[:80]!r}") from None
+    return value
 
 
 def _validation_detail(e: ValidationError) -> str:
@@ -165,6 +180,9 @@ _REGISTER_BODY = {"requestBody": {"required": True, "content": {
         "num_steps": {"type": "integer", "minimum": 1, "maximum": 100}, "seed": {"type": "integer"},
         "voxel_size": {"type": "number"}, "refine": {"type": "boolean"},
         "units": {"type": "string", "enum": ["m", "cm", "mm"]},
+        "dof": {"type": "integer", "enum": [6, 4, 3]}, "gravity": {"type": "string", "description": "JSON [x, y, z]"},
+        "init": {"type": "string", "description": "JSON 4x4"}, "trust_radius": {"type": "number"},
+        "trust_angle": {"type": "number"},
         "num_hypotheses": {"type": "integer", "minimum": 1, "maximum": 16},
         "timeout_ms": {"type": "integer", "minimum": 100},
         "return_steps": {"type": "boolean"}}}},
@@ -203,9 +221,18 @@ async def _prepare_call(request: Request) -> tuple[RegistrationPipeline, Call, R
     k_hyp = opts.num_hypotheses or settings.default_hypotheses
     timeout_s = opts.timeout_ms / 1000.0 if opts.timeout_ms else settings.request_timeout_s
 
+    f_m = UNIT_M[opts.units]
+    init = None
+    if opts.init is not None:
+        init = np.asarray(opts.init, dtype=np.float64)
+        init[:3, 3] *= f_m                                                 # to metres, like the clouds
+    prior = Prior(dof=str(opts.dof), gravity=None if opts.gravity is None else np.asarray(opts.gravity, np.float64),
+                  init=init, trust_radius=None if opts.trust_radius is None else opts.trust_radius * f_m,
+                  trust_angle=opts.trust_angle)
+
     def call(token: CancelToken) -> RegistrationResult:
         r = pipeline.register(src, ref, num_steps=opts.num_steps, seed=opts.seed, voxel_size=opts.voxel_size,
-                              refine=opts.refine, num_hypotheses=k_hyp, progress=token.check)
+                              refine=opts.refine, num_hypotheses=k_hyp, progress=token.check, prior=prior)
         if opts.units != "m":                                              # translations back in the caller's units
             f = UNIT_M[opts.units]
             for t in [r.transformation, *r.step_transformations, *(h.transformation for h in r.hypotheses)]:

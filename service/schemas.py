@@ -3,7 +3,8 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
-from pydantic import BaseModel, ConfigDict, Field
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 if TYPE_CHECKING:
     from service.pipeline import RegistrationResult
@@ -28,6 +29,36 @@ class RegisterOptions(BaseModel):
     num_hypotheses: int | None = Field(None, ge=1, le=16, description="K independent DDIM chains (seeds (seed, k)); "
                                        "each gives a pose, the best-supported one is the answer (default: the "
                                        "server's DIFFREG_DEFAULT_HYPOTHESES, 3)")
+
+
+    dof: int = Field(6, description="6: full rigid; 4: yaw about `gravity` + translation (both clouds "
+                     "gravity-aligned); 3: translation only")
+    gravity: list[float] | None = Field(None, min_length=3, max_length=3, description="up axis for dof=4 "
+                                        "(default [0, 0, 1]), in both clouds' frames")
+    init: list[list[float]] | None = Field(None, description="4x4 initial guess (source -> target); it competes "
+                                           "as a hypothesis")
+    trust_radius: float | None = Field(None, gt=0, description="with init: discard answers whose translation is "
+                                       "farther than this from init's (same units as the clouds)")
+    trust_angle: float = Field(180.0, gt=0, le=180, description="with init: discard answers rotated more than this "
+                               "(deg) from init's rotation")
+
+    @model_validator(mode="after")
+    def _check_prior(self) -> "RegisterOptions":
+        if self.dof not in (3, 4, 6):
+            raise ValueError("dof must be 6, 4 or 3")
+        if self.gravity is not None and not (np.isfinite(self.gravity).all() and np.linalg.norm(self.gravity) > 1e-9):
+            raise ValueError("gravity must be a finite non-zero 3-vector")
+        if self.init is not None:
+            t = np.asarray(self.init, dtype=np.float64)
+            if t.shape != (4, 4) or not np.isfinite(t).all():
+                raise ValueError("init must be a finite 4x4 matrix")
+            r = t[:3, :3]
+            if not (np.allclose(r @ r.T, np.eye(3), atol=1e-4) and np.linalg.det(r) > 0
+                    and np.allclose(t[3], [0, 0, 0, 1], atol=1e-9)):
+                raise ValueError("init must be rigid: orthonormal rotation with det +1 and last row [0, 0, 0, 1]")
+        if self.trust_radius is not None and self.init is None:
+            raise ValueError("trust_radius needs init")
+        return self
 
 
 class RegisterJSON(RegisterOptions):
@@ -74,6 +105,8 @@ class RegisterResponse(BaseModel):
                                      "within 15 deg / 0.3 m of the truth (README: Trust)")
     estimated_overlap: float = Field(..., description="share of the source with target support after alignment")
     trust_features: dict[str, float] = Field(..., description="the inputs of `confidence`")
+    prior: dict[str, Any] = Field(..., description="constraints used: dof, gravity, init, trust region, and "
+                                  "whether the init itself was the best-supported answer")
     step_transformations: list[list[list[float]]] | None = Field(
         None, description="pose read off x_t at each DDIM step (with return_steps=true)")
     timings_ms: dict[str, float]
@@ -108,7 +141,7 @@ def register_response(result: "RegistrationResult", model: dict[str, str], reque
         ambiguity=round(result.ambiguity, 6),
         status=result.status, confidence=None if result.confidence is None else round(result.confidence, 6),
         estimated_overlap=round(result.estimated_overlap, 6),
-        trust_features={k: round(v, 6) for k, v in result.trust_features.items()},
+        trust_features={k: round(v, 6) for k, v in result.trust_features.items()}, prior=result.prior,
         step_transformations=[t.tolist() for t in result.step_transformations] if return_steps else None,
         timings_ms=result.timings_ms,
         model=model,

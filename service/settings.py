@@ -31,6 +31,8 @@ class Settings(BaseSettings):
                                     "does not say (num_hypotheses); see README 'Hypotheses and ambiguity'")
     max_hypotheses: int = Field(8, ge=1, le=16)
     log_level: str = "info"
+    api_key: str | None = None
+    cors_origins: list[str] = []
 
 
 def get_settings() -> Settings:

@@ -34,6 +34,37 @@ DEFAULT_HYPOTHESES = 3        # K: 18/20 -> 20/20 random motions of the real pai
 
 
 @dataclass(frozen=True)
+class Prior:
+    """What the caller already knows. dof: "6" (default), "4" (yaw about ``gravity`` + translation; both
+    clouds gravity-aligned), "3" (translation only). init: a 4x4 guess in the frames sent; it competes as a
+    hypothesis. trust_radius (m) / trust_angle (deg): answers farther from init are discarded."""
+
+    dof: str = "6"
+    gravity: NDArray[np.float64] | None = None
+    init: NDArray[np.float64] | None = None
+    trust_radius: float | None = None
+    trust_angle: float = 180.0
+
+    def acceptor(self, init_c: NDArray[np.float64]) -> Callable[[NDArray[np.float64], NDArray[np.float64]],
+                                                                NDArray[np.bool_]]:
+        r0, t0 = init_c[:3, :3], init_c[:3, 3]
+        cos_max = np.cos(np.radians(min(self.trust_angle, 180.0)))
+        radius = float(self.trust_radius if self.trust_radius is not None else np.inf)
+
+        def accept(r: NDArray[np.float64], t: NDArray[np.float64]) -> NDArray[np.bool_]:
+            c = (np.einsum("hij,ij->h", r, r0) - 1.0) / 2.0              # cos of the angle between R and R0
+            return (np.linalg.norm(t - t0, axis=1) <= radius) & (c >= cos_max - 1e-12)
+        return accept
+
+    def describe(self, init_kept: bool) -> dict[str, Any]:
+        g = [0.0, 0.0, 1.0] if self.gravity is None else \
+            (np.asarray(self.gravity, np.float64) / np.linalg.norm(self.gravity)).tolist()
+        return {"dof": int(self.dof), "gravity": g if self.dof == "4" else None, "init": self.init is not None,
+                "trust_radius": self.trust_radius, "trust_angle": self.trust_angle if self.init is not None else None,
+                "init_kept": init_kept}
+
+
+@dataclass(frozen=True)
 class HypothesisOut:
     transformation: NDArray[np.float64]         # (4, 4) coarse pose (before ICP), original frames
     score: float                                # fitness of that pose (the ranking key)
@@ -62,6 +93,7 @@ class RegistrationResult:
     confidence: float | None                    # calibrated P(correct); None without calibration.json
     status: str | None                          # ok | uncertain | failed; None without calibration.json
     estimated_overlap: float                    # share of the source with target support after alignment
+    prior: dict[str, Any]                       # the constraints used (Prior.describe)
     timings_ms: dict[str, float] = field(default_factory=dict)
 
 
@@ -131,8 +163,9 @@ class RegistrationPipeline:
 
     def register(self, source: NDArray[np.floating], target: NDArray[np.floating], *, num_steps: int | None = None,
                  seed: int = 0, voxel_size: float | None = None, refine: bool = True, num_hypotheses: int = DEFAULT_HYPOTHESES,
-                 progress: Progress | None = None) -> RegistrationResult:
+                 progress: Progress | None = None, prior: Prior | None = None) -> RegistrationResult:
         """(n, 3), (m, 3) metres, any frames -> RegistrationResult (transform maps source into target).
+        ``prior`` (see Prior): a dof constraint and/or an initial guess with a trust region.
 
         ``num_hypotheses`` K > 1 runs K DDIM chains from independent x_T (seeded by (seed, k)), turns each
         into a pose, ranks them (service.pipeline.hypotheses) and refines the best one.
@@ -161,6 +194,11 @@ class RegistrationPipeline:
         else:   # automatic: the trained grid, or the scan's own spacing when it is sparser (fitness threshold 2 vs)
             spacing = estimate_spacing(src_f, sample=2000, rng_seed=0, field="source")
             vs, vs_source = max(float(cfg["preprocess"]["voxel_size"]), round(spacing, 4)), "auto"
+        prior = prior or Prior()
+        eye3 = np.eye(3)
+        init_c = None if prior.init is None else \
+            make_transform(eye3, -c_ref) @ np.asarray(prior.init, np.float64) @ make_transform(eye3, c_src)
+        accept = None if init_c is None or prior.trust_radius is None else prior.acceptor(init_c)
         k_hyp = max(1, int(num_hypotheses))
         iters = max(MIN_RANSAC_PER_CHAIN, int(pose_cfg["ransac_iterations"]) // k_hyp)
         total_steps = k_hyp * schedule.num_steps
@@ -177,7 +215,8 @@ class RegistrationPipeline:
             s_pts = src.points_c[corr[:, 0].astype(np.int64)].astype(np.float64)
             r_pts = ref.points_c[corr[:, 1].astype(np.int64)].astype(np.float64)
             rr = ransac_rigid(s_pts, r_pts, corr[:, 2], float(pose_cfg["inlier_threshold"]), iters,
-                              np.random.default_rng([seed, k, 1]), tick=lambda k=k: tick("pose", k, k_hyp))
+                              np.random.default_rng([seed, k, 1]), tick=lambda k=k: tick("pose", k, k_hyp),
+                              dof=prior.dof, gravity=prior.gravity, accept=accept)
             score, _ = fitness_rmse(score_pts, ref_tree, rr.transform_src_to_ref, 2.0 * vs)
             hyps.append(Hypothesis(rr.transform_src_to_ref, score,
                                    float(rr.inlier_mask.mean()) if len(corr) else 0.0, int(rr.inlier_mask.sum()),
@@ -186,21 +225,30 @@ class RegistrationPipeline:
             timer.ms["denoise"] += (t1 - t0) * 1000.0
             timer.ms["pose"] += (time.perf_counter() - t1) * 1000.0
         timer.ms["denoise"], timer.ms["pose"] = round(timer.ms["denoise"], 2), round(timer.ms["pose"], 2)
+        if init_c is not None:                          # the caller's guess competes as one more hypothesis
+            score, _ = fitness_rmse(score_pts, ref_tree, init_c, 2.0 * vs)
+            hyps.append(Hypothesis(init_c, score, 0.0, 0, -1, np.zeros((0, 3)), np.zeros(0, bool), [], 0.0))
         ranked = rank(hyps)
         best = ranked[0]
-        transform_c, corr = best.transform_c, best.correspondences
+        chains = [h for h in ranked if h.chain >= 0]
+        transform_c, corr = best.transform_c, chains[0].correspondences
+        warps = (best if best.chain >= 0 else chains[0]).warps
         if refine:
             tick("refine", 0, 1)
             with timer("refine"):
                 icp_src = src_f[::max(1, -(-len(src_f) // ICP_POINTS))]
-                transform_c = icp_point_to_point(icp_src, ref_tree, ref_f, transform_c,
-                                                 float(pose_cfg["icp_max_distance"]), int(pose_cfg["icp_iterations"]))
+                refined_c = icp_point_to_point(icp_src, ref_tree, ref_f, transform_c,
+                                               float(pose_cfg["icp_max_distance"]), int(pose_cfg["icp_iterations"]),
+                                               prior.dof, prior.gravity)
+                if accept is None or accept(refined_c[None, :3, :3], refined_c[None, :3, 3])[0]:
+                    transform_c = refined_c                # ICP may not leave the trust region
         with timer("evaluate"):
             fitness, rmse = fitness_rmse(src_f, ref_tree, transform_c, 2.0 * vs)
             src_idx = _input_index(src, corr[:, 0], src_tree)
             ref_idx = _input_index(ref, corr[:, 1], ref_tree)
-            feats = trust_features(fitness, rmse, vs, best.score, support(ranked), k_hyp, ambiguity(ranked),
-                                   best.inlier_ratio, best.num_inliers, best.matched_mass)
+            top = chains[0]
+            feats = trust_features(fitness, rmse, vs, top.score, support(chains), k_hyp, ambiguity(chains),
+                                   top.inlier_ratio, top.num_inliers, top.matched_mass)
             conf = self.calibration.confidence(feats) if self.calibration else None
         eye = np.eye(3)
         uncentre = lambda t: make_transform(eye, c_ref) @ t @ make_transform(eye, -c_src)  # noqa: E731
@@ -210,13 +258,13 @@ class RegistrationPipeline:
             fitness=fitness, inlier_rmse=rmse,
             correspondences=np.stack([np.asarray(src_idx, np.float64), np.asarray(ref_idx, np.float64), corr[:, 2]], 1)
             if len(corr) else np.zeros((0, 3)),
-            inlier_ratio=best.inlier_ratio,
+            inlier_ratio=chains[0].inlier_ratio,
             num_steps=schedule.num_steps, seed=seed, voxel_size=vs, voxel_size_source=vs_source, refined=refine,
             num_superpoints={"source": len(src.points_c), "target": len(ref.points_c)},
-            step_transformations=[uncentre(w.astype(np.float64)) for w in best.warps],
+            step_transformations=[uncentre(w.astype(np.float64)) for w in warps],
             hypotheses=[HypothesisOut(uncentre(h.transform_c), h.score, h.inlier_ratio, h.num_inliers, h.chain)
                         for h in ranked],
-            ambiguity=ambiguity(ranked),
+            ambiguity=ambiguity(chains), prior=prior.describe(init_kept=init_c is not None and best.chain < 0),
             trust_features=feats, confidence=conf,
             status=self.calibration.status(conf) if self.calibration and conf is not None else None,
             estimated_overlap=fitness,

@@ -57,6 +57,60 @@ def weighted_procrustes(src: F64, ref: F64, w: F64 | None = None) -> F64:
     return make_transform(r, mu_r - r @ mu_s)
 
 
+DOFS = ("6", "4", "3")   # full rigid; yaw about the gravity axis + translation; translation only
+
+
+def gravity_basis(gravity: F64) -> F64:
+    """An orthonormal basis (3, 3) whose last row is the unit gravity axis (rows: e1, e2, g)."""
+    g = np.asarray(gravity, dtype=np.float64)
+    g = g / np.linalg.norm(g)
+    a = np.array([1.0, 0.0, 0.0]) if abs(g[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(g, a)
+    e1 /= np.linalg.norm(e1)
+    return np.stack([e1, np.cross(g, e1), g])
+
+
+def constrained_procrustes(src: F64, ref: F64, w: F64 | None = None, dof: str = "6",
+                           gravity: F64 | None = None) -> F64:
+    """Weighted least-squares pose with ``dof`` degrees of freedom: (K, 3), (K, 3), (K,) -> (4, 4).
+
+    "6": Kabsch. "4": rotation about the gravity axis only (roll and pitch stay exactly zero) plus
+    translation, the closed form theta = atan2(sum w (a x b)_g, sum w a . b) in the plane normal to g.
+    "3": translation only (R = I)."""
+    if dof == "6":
+        return weighted_procrustes(src, ref, w)
+    w = np.ones(len(src)) if w is None else np.asarray(w, dtype=np.float64)
+    w = w / max(w.sum(), 1e-12)
+    mu_s, mu_r = w @ src, w @ ref
+    if dof == "3":
+        return make_transform(np.eye(3), mu_r - mu_s)
+    b = gravity_basis(np.array([0.0, 0.0, 1.0]) if gravity is None else gravity)
+    a, c = (src - mu_s) @ b.T, (ref - mu_r) @ b.T                        # coordinates (e1, e2, g)
+    theta = np.arctan2(w @ (a[:, 0] * c[:, 1] - a[:, 1] * c[:, 0]), w @ (a[:, 0] * c[:, 0] + a[:, 1] * c[:, 1]))
+    rz = np.array([[np.cos(theta), -np.sin(theta), 0.0], [np.sin(theta), np.cos(theta), 0.0], [0.0, 0.0, 1.0]])
+    r = b.T @ rz @ b
+    return make_transform(r, mu_r - r @ mu_s)
+
+
+def _batched_constrained(src: F64, ref: F64, dof: str, gravity: F64 | None) -> tuple[F64, F64]:
+    """As _batched_kabsch for dof "4" / "3": (H, 3, 3) samples -> R (H, 3, 3), t (H, 3)."""
+    if dof == "6":
+        return _batched_kabsch(src, ref)
+    mu_s, mu_r = src.mean(1, keepdims=True), ref.mean(1, keepdims=True)
+    h = len(src)
+    if dof == "3":
+        return np.tile(np.eye(3), (h, 1, 1)), (mu_r - mu_s)[:, 0]
+    b = gravity_basis(np.array([0.0, 0.0, 1.0]) if gravity is None else gravity)
+    a, c = (src - mu_s) @ b.T, (ref - mu_r) @ b.T
+    theta = np.arctan2((a[..., 0] * c[..., 1] - a[..., 1] * c[..., 0]).sum(1),
+                       (a[..., 0] * c[..., 0] + a[..., 1] * c[..., 1]).sum(1))
+    rz = np.zeros((h, 3, 3))
+    rz[:, 0, 0], rz[:, 0, 1], rz[:, 1, 0], rz[:, 1, 1], rz[:, 2, 2] = (np.cos(theta), -np.sin(theta), np.sin(theta),
+                                                                         np.cos(theta), 1.0)
+    r = b.T[None] @ rz @ b[None]
+    return r, mu_r[:, 0] - np.einsum("hij,hj->hi", r, mu_s[:, 0])
+
+
 def _batched_kabsch(src: F64, ref: F64) -> tuple[F64, F64]:
     """Unweighted Kabsch for a batch of minimal samples: (H, 3, 3) src, ref -> R (H, 3, 3), t (H, 3)."""
     mu_s, mu_r = src.mean(1, keepdims=True), ref.mean(1, keepdims=True)
@@ -94,10 +148,13 @@ def _edge_consistent(src: F64, ref: F64, idx: NDArray[np.int64], ratio: float) -
 
 def ransac_rigid(src: F64, ref: F64, weights: F64, threshold: float, iterations: int,
                  rng: np.random.Generator, batch: int = 5000, edge_ratio: float = 0.9,
-                 tick: Callable[[], None] | None = None) -> RansacResult:
+                 tick: Callable[[], None] | None = None, dof: str = "6", gravity: F64 | None = None,
+                 accept: Callable[[F64, F64], NDArray[np.bool_]] | None = None) -> RansacResult:
     """RANSAC over correspondences (3-point samples drawn with probability ~ weight, pruned by the edge-length
     check), scored by the summed weight of inliers, then inlier-reweighted Procrustes:
-    (K, 3), (K, 3), (K,) -> RansacResult. ``tick()`` runs before each batch (it may raise to abort)."""
+    (K, 3), (K, 3), (K,) -> RansacResult. ``tick()`` runs before each batch (it may raise to abort).
+    ``dof`` / ``gravity`` constrain the model (see constrained_procrustes); ``accept(R, t) -> (h,) bool``
+    discards hypotheses outside a prior (an initial guess's trust region)."""
     k = len(src)
     if k < 3:
         return RansacResult(np.eye(4), np.zeros(k, dtype=bool), 0)
@@ -115,9 +172,11 @@ def ransac_rigid(src: F64, ref: F64, weights: F64, threshold: float, iterations:
         if len(idx) == 0:
             continue
         for c in range(0, len(idx), 512):                                   # bounded (512, K, 3) blocks
-            r, t = _batched_kabsch(src[idx[c:c + 512]], ref[idx[c:c + 512]])
+            r, t = _batched_constrained(src[idx[c:c + 512]], ref[idx[c:c + 512]], dof, gravity)
             res = np.einsum("hij,kj->hki", r, src) + t[:, None, :] - ref[None]   # (h, K, 3)
             score = ((res ** 2).sum(-1) < thr2).astype(np.float64) @ weights      # (h,)
+            if accept is not None:
+                score[~accept(r, t)] = -1.0
             b = int(np.argmax(score))
             if score[b] > best_score:
                 best_score, best_t = float(score[b]), make_transform(r[b], t[b])
@@ -127,14 +186,15 @@ def ransac_rigid(src: F64, ref: F64, weights: F64, threshold: float, iterations:
         mask = res < thr2
         if mask.sum() < 3:
             break
-        transform = weighted_procrustes(src[mask], ref[mask], weights[mask])
+        transform = constrained_procrustes(src[mask], ref[mask], weights[mask], dof, gravity)
     mask = ((apply_transform(transform, src) - ref) ** 2).sum(1) < thr2
     return RansacResult(transform, mask, iterations)
 
 
 def icp_point_to_point(src: F64, ref_tree: cKDTree, ref: F64, init: F64, max_distance: float,
-                       iterations: int) -> F64:
-    """Point-to-point ICP from init: src (n, 3), ref (m, 3) with its tree -> refined transform (4, 4)."""
+                       iterations: int, dof: str = "6", gravity: F64 | None = None) -> F64:
+    """Point-to-point ICP from init: src (n, 3), ref (m, 3) with its tree -> refined transform (4, 4).
+    With dof "4" / "3" every step keeps the constraint, so the result does too (given a constrained init)."""
     transform = init.copy()
     for _ in range(iterations):
         moved = apply_transform(transform, src)
@@ -142,7 +202,7 @@ def icp_point_to_point(src: F64, ref_tree: cKDTree, ref: F64, init: F64, max_dis
         ok = np.isfinite(d)
         if ok.sum() < 10:
             break
-        step = weighted_procrustes(moved[ok], ref[j[ok]])
+        step = constrained_procrustes(moved[ok], ref[j[ok]], None, dof, gravity)
         transform = step @ transform
         if np.linalg.norm(step[:3, 3]) < 1e-5 and np.abs(step[:3, :3] - np.eye(3)).max() < 1e-6:
             break

@@ -51,7 +51,7 @@ class SlowPipeline:
         return RegistrationResult(
             transformation=eye, fitness=1.0, inlier_rmse=0.0, correspondences=np.zeros((0, 3)), inlier_ratio=1.0,
             num_steps=1, seed=0, voxel_size=0.025, voxel_size_source="auto", refined=False, num_superpoints={"source": 300, "target": 300},
-            step_transformations=[eye], hypotheses=[HypothesisOut(eye, 1.0, 1.0, 3, 0)], ambiguity=0.0,
+            step_transformations=[eye], hypotheses=[HypothesisOut(eye, 1.0, 1.0, 3, 0)], ambiguity=0.0, prior={"dof": 6},
             trust_features={"fitness": 1.0}, confidence=None, status=None, estimated_overlap=1.0,
             timings_ms={"denoise": 20.0 * self.steps, "total": 20.0 * self.steps})
 
