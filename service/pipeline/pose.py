@@ -149,12 +149,15 @@ def _edge_consistent(src: F64, ref: F64, idx: NDArray[np.int64], ratio: float) -
 def ransac_rigid(src: F64, ref: F64, weights: F64, threshold: float, iterations: int,
                  rng: np.random.Generator, batch: int = 5000, edge_ratio: float = 0.9,
                  tick: Callable[[], None] | None = None, dof: str = "6", gravity: F64 | None = None,
-                 accept: Callable[[F64, F64], NDArray[np.bool_]] | None = None) -> RansacResult:
+                 accept: Callable[[F64, F64], NDArray[np.bool_]] | None = None,
+                 confidence: float = 0.9999) -> RansacResult:
     """RANSAC over correspondences (3-point samples drawn with probability ~ weight, pruned by the edge-length
     check), scored by the summed weight of inliers, then inlier-reweighted Procrustes:
     (K, 3), (K, 3), (K,) -> RansacResult. ``tick()`` runs before each batch (it may raise to abort).
     ``dof`` / ``gravity`` constrain the model (see constrained_procrustes); ``accept(R, t) -> (h,) bool``
-    discards hypotheses outside a prior (an initial guess's trust region)."""
+    discards hypotheses outside a prior (an initial guess's trust region).
+    Stops early, as Open3D's RANSACConvergenceCriteria does, once ``done`` samples make missing a better
+    model unlikely: done >= log(1 - confidence) / log(1 - w^3), w the best model's inlier share by weight."""
     k = len(src)
     if k < 3:
         return RansacResult(np.eye(4), np.zeros(k, dtype=bool), 0)
@@ -180,6 +183,9 @@ def ransac_rigid(src: F64, ref: F64, weights: F64, threshold: float, iterations:
             b = int(np.argmax(score))
             if score[b] > best_score:
                 best_score, best_t = float(score[b]), make_transform(r[b], t[b])
+        w_in = min(max(best_score, 0.0) / max(float(weights.sum()), 1e-12), 1.0 - 1e-9)
+        if w_in > 0 and done >= np.log(1.0 - confidence) / np.log(1.0 - w_in ** 3):
+            break
     transform = best_t
     for _ in range(3):                                                     # refine on the inliers
         res = ((apply_transform(transform, src) - ref) ** 2).sum(1)
