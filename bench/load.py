@@ -6,7 +6,7 @@
 A real server process (``python -m service``) on 127.0.0.1 with DIFFREG_MAX_CONCURRENCY=C and
 DIFFREG_MAX_QUEUE=Q admits C + Q requests at once; ``--clients`` (default 4 (C + Q)) threads send the same
 registration back to back until ``--requests`` have been answered. Rejected requests (429/503) are retried
-after a short pause, like a client honouring Retry-After would (shortened to keep the run short). Recorded:
+after ``--backoff`` seconds, like a client honouring Retry-After would (shortened to keep the run short). Recorded:
 status counts, latency of admitted (200) and rejected responses (p50/p90/p99), and the server's RSS
 (/proc/<pid>/status VmRSS) sampled every second.
 """
@@ -83,6 +83,7 @@ def main() -> None:
     ap.add_argument("--queue", type=int, default=1)
     ap.add_argument("--clients", type=int, default=None, help="default 4 x (concurrency + queue)")
     ap.add_argument("--threads", type=int, default=1, help="DIFFREG_ORT_THREADS")
+    ap.add_argument("--backoff", type=float, default=0.2, help="client pause after a 429/503 (s)")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "load.json")
     args = ap.parse_args()
     import httpx
@@ -132,7 +133,7 @@ def main() -> None:
                         elif code in ("429", "503"):
                             rej_lat.append(dt)
                     if code != "200":
-                        time.sleep(0.05)
+                        time.sleep(args.backoff)
 
         def sampler() -> None:
             while not done.is_set():
@@ -163,6 +164,7 @@ def main() -> None:
     res = {
         "setup": {"model": args.model, "model_dir": str(model_dir.relative_to(ROOT)), "clients": clients,
                   "max_concurrency": args.concurrency, "max_queue": args.queue, "ort_threads": args.threads,
+                  "client_backoff_s": args.backoff,
                   "requests_answered": len(ok_lat), "wall_s": round(wall, 1),
                   "machine": f"{platform.machine()}, {os.cpu_count()} cpus",
                   "command": "python bench/load.py " + " ".join(sys.argv[1:])},

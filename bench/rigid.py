@@ -155,7 +155,7 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--model-dir", type=Path, default=ROOT / "artifacts" / "diffreg-pc2pc-0.1.0")
+    ap.add_argument("--model-dir", type=Path, default=None, help="default: the service default model")
     ap.add_argument("--pairs-per-split", type=int, default=100)
     ap.add_argument("--num-steps", type=int, default=None, help="DDIM steps (default: the model's)")
     ap.add_argument("--hypotheses", type=int, default=DEFAULT_HYPOTHESES, help="K DDIM chains per pair")
@@ -165,6 +165,9 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "rigid.json")
     args = ap.parse_args()
 
+    if args.model_dir is None:
+        from service.settings import DEFAULT_MODEL_DIR
+        args.model_dir = DEFAULT_MODEL_DIR
     pipe = RegistrationPipeline.load(args.model_dir, threads=args.threads)
     methods: dict[str, Callable[[dict[str, Any]], dict[str, Any]]] = {
         "diffreg": run_diffreg(pipe, args.num_steps, args.hypotheses)}
