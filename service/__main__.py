@@ -13,7 +13,14 @@ def main() -> None:
     args = ap.parse_args()
     if args.model_dir:
         os.environ["DIFFREG_MODEL_DIR"] = args.model_dir
+    import signal
+    import sys
+
     import uvicorn
+
+    # uvicorn drains in-flight requests on SIGTERM, then re-raises the signal to the handler that was there
+    # before it: make that a clean exit, so orchestrators see status 0 after a graceful stop
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
 
     uvicorn.run("service.main:create_app", factory=True, host=args.host, port=args.port,
                 timeout_graceful_shutdown=30, access_log=False)

@@ -16,6 +16,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service import __version__
 from service.errors import DiffRegError
+from service.schemas import Problem
 from service.execution import Executor
 from service.jobs import JobStore
 from service.metrics import Metrics
@@ -121,7 +122,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @app.exception_handler(StarletteHTTPException)
     async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
-        return problem(request, exc.status_code, f"http-{exc.status_code}", str(exc.detail), str(exc.detail))
+        headers = dict(getattr(exc, "headers", None) or {})
+        if exc.status_code == 405:   # RFC 9110: Allow lists every method of the resource, over all its routes
+            headers["Allow"] = ", ".join(sorted(_allowed_methods(app, request.scope)))
+        return problem(request, exc.status_code, f"http-{exc.status_code}", str(exc.detail), str(exc.detail),
+                       headers)
 
     @app.exception_handler(Exception)
     async def unexpected(request: Request, exc: Exception) -> JSONResponse:
@@ -129,4 +134,32 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         metrics.errors.labels("internal").inc()
         return problem(request, 500, "internal", "Internal error", "unexpected server error; see logs with request_id")
 
+    app.openapi = lambda: _openapi_with_problems(app)                 # type: ignore[method-assign]
     return app
+
+
+def _allowed_methods(app: FastAPI, scope: dict[str, Any]) -> set[str]:
+    """Methods the OpenAPI document lists for the requested path (several routes may share one path)."""
+    path = scope.get("path", "")
+    out: set[str] = set()
+    for template, ops in app.openapi().get("paths", {}).items():
+        if re.fullmatch(re.sub(r"\\{[^/]+?\\}", "[^/]+", re.escape(template)), path):
+            out |= {m.upper() for m in ops}
+    return out | ({"HEAD"} if "GET" in out else set())
+
+
+def _openapi_with_problems(app: FastAPI) -> dict[str, Any]:
+    """Errors are answered as application/problem+json with the Problem schema: say so in the document
+    (FastAPI would list them as application/json, and its default 422 as HTTPValidationError)."""
+    if app.openapi_schema:
+        return app.openapi_schema
+    from fastapi.openapi.utils import get_openapi
+    spec = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+    spec.setdefault("components", {}).setdefault("schemas", {})["Problem"] = Problem.model_json_schema()
+    for path in spec.get("paths", {}).values():
+        for op in path.values():
+            for code, resp in op.get("responses", {}).items():
+                if code[:1] in ("4", "5"):
+                    resp["content"] = {PROBLEM: {"schema": {"$ref": "#/components/schemas/Problem"}}}
+    app.openapi_schema = spec
+    return spec

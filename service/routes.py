@@ -14,6 +14,7 @@ from fastapi.responses import JSONResponse, Response
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import UploadFile
+from starlette.formparsers import MultiPartParser
 
 from service.errors import BadInput, DiffRegError, TooLarge
 from service.execution import Busy, Cancelled, CancelToken, Executor
@@ -74,6 +75,9 @@ async def _read_body(request: Request, limit: int) -> bytes:
 
 
 _FORM_FILES = ("source", "target")
+# The body is already in memory (capped by _read_body): keep file parts there too instead of spooling parts
+# over 1 MiB to a temporary file, which fails on a read-only or full /tmp (found by tests/test_faults.py).
+MultiPartParser.spool_max_size = 1 << 40
 
 
 def _parse_json(body: bytes, settings: Settings, limits: dict[str, int]

@@ -30,7 +30,10 @@ from starlette.datastructures import Headers
 
 log = logging.getLogger("diffreg")
 
-OPEN_PATHS: frozenset[str] = frozenset({"/healthz", "/readyz"})
+# probes, and the viewer's page and static files (they hold no data; the page asks for the key and sends it
+# with its API calls, a browser cannot send a header when it opens a page)
+OPEN_PATHS: frozenset[str] = frozenset({"/healthz", "/readyz", "/"})
+OPEN_PREFIXES: tuple[str, ...] = ("/static/",)
 PROBLEM = "application/problem+json"
 _RID = re.compile(r"^[A-Za-z0-9._-]{1,64}$")
 
@@ -69,10 +72,17 @@ class ApiKeyMiddleware:
         self.app, self._key, self.open_paths = app, api_key, frozenset(open_paths)
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http" or scope.get("path", "") in self.open_paths:
-            await self.app(scope, receive, send)
+        path = scope.get("path", "")
+        if scope["type"] not in ("http", "websocket") or path in self.open_paths or path.startswith(OPEN_PREFIXES):
+            await self.app(scope, receive, send)          # lifespan, probes
             return
         headers = Headers(scope=scope)
+        if scope["type"] == "websocket":                  # none today; fail closed if one is added
+            if key_matches(presented_key(headers), self._key):
+                await self.app(scope, receive, send)
+            else:
+                await send({"type": "websocket.close", "code": 1008})
+            return
         if scope.get("method") == "OPTIONS" and "access-control-request-method" in headers:
             await self.app(scope, receive, send)      # a preflight; CORSMiddleware (outside) answers it
             return

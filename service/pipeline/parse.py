@@ -1025,6 +1025,10 @@ def _pcd_compressed(
         )
     if npts == 0:
         return np.empty((0, 3), dtype=np.float64)
+    if expected > ctx.decompress_limit:   # a small LZF body can expand without bound (bench/reliability found it)
+        raise ctx.too_large(
+            f"PCD binary_compressed body would expand to {expected} bytes; the limit is {ctx.decompress_limit}"
+        )
     raw = lzf_decompress(memoryview(buf)[pos + 8 : pos + 8 + csize], expected, ctx=ctx)
     # field-by-field (SoA): all points' values of field 0, then field 1, ...
     xyz = np.empty((npts, 3), dtype=np.float64)

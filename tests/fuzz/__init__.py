@@ -1,0 +1,1 @@
+"""Coverage-guided fuzz targets for the point-cloud parsers (atheris / libFuzzer); see tests/fuzz/README.md."""

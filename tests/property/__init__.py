@@ -1,0 +1,1 @@
+"""Property-based tests (hypothesis): parsers, numerics and the API schema (schemathesis)."""
