@@ -102,6 +102,12 @@ def load_table(res: dict) -> str:
     return "\n".join(rows)
 
 
+def reliability_table(res: dict) -> str:
+    sys.path.insert(0, str(ROOT / "bench"))
+    from reliability import markdown                                       # the bench's own table
+    return markdown(res).strip()
+
+
 def replace(text: str, key: str, body: str) -> str:
     pat = re.compile(rf"(<!-- bench:{key} -->\n).*?(\n<!-- /bench:{key} -->)", re.S)
     if not pat.search(text):
@@ -113,7 +119,7 @@ def main() -> None:
     readme = ROOT / "README.md"
     text = readme.read_text()
     for key, fn in (("rigid", rigid_table), ("steps", steps_table), ("scaling", scaling_table),
-                    ("trust", trust_table), ("load", load_table)):
+                    ("trust", trust_table), ("load", load_table), ("reliability", reliability_table)):
         path = ROOT / "bench" / "results" / f"{key}.json"
         if path.exists():
             text = replace(text, key, fn(json.loads(path.read_text())))

@@ -120,6 +120,17 @@ def canvas_pixels(page: object) -> np.ndarray:
     return decode_png(base64.b64decode(url.split(",", 1)[1]))
 
 
+def wait_for_colours(page: object, timeout_s: float = 15.0) -> np.ndarray:
+    """The canvas once both clouds are drawn (the next animation frame may lag on a loaded machine)."""
+    t_end = time.monotonic() + timeout_s
+    while True:
+        img = canvas_pixels(page)
+        _, orange, blue = colour_counts(img)
+        if (orange > 1000 and blue > 1000) or time.monotonic() > t_end:
+            return img
+        page.wait_for_timeout(200)
+
+
 def colour_counts(img: np.ndarray) -> tuple[int, int, int]:
     """(pixels not background, orange-ish pixels, blue-ish pixels)."""
     r, g, b = img[..., 0], img[..., 1], img[..., 2]
@@ -148,7 +159,7 @@ def test_viewer_registers_the_3dmatch_pair(browser, server, real_dir):
                                "document.querySelector(`#${r}-info`).textContent))", timeout=20_000)
         # 268,977 points: over the display limit, so the page shows a thinned cloud
         assert "showing" in page.locator("#source-info").inner_text()
-        before = canvas_pixels(page)
+        before = wait_for_colours(page)
         assert colour_counts(before)[1] > 1000 and colour_counts(before)[2] > 1000, "preview not drawn"
 
         page.click("#register")
@@ -173,7 +184,7 @@ def test_viewer_registers_the_3dmatch_pair(browser, server, real_dir):
         assert len(steps) == result["num_steps"] >= 1
 
         # the WebGL canvas shows both clouds (and the correspondence lines)
-        after = canvas_pixels(page)
+        after = wait_for_colours(page)
         not_bg, orange, blue = colour_counts(after)
         assert not_bg > 0.02 * after.shape[0] * after.shape[1], f"canvas nearly empty ({not_bg} pixels)"
         assert orange > 1000 and blue > 1000, (orange, blue)
