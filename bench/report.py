@@ -49,15 +49,20 @@ def steps_table(res: dict) -> str:
     return "\n".join(rows)
 
 
+def _peaks(r: dict) -> str:
+    p = r.get("peak_rss_mb_by_stage", {})
+    return f"{p.get('parse', 0):.0f} / {p.get('preprocess', 0):.0f} / {r['peak_rss_mb']:.0f}"
+
+
 def scaling_table(res: dict) -> str:
     rows = ["| points per cloud | upload (MB/cloud) | parse | preprocess | backbone | denoise | pose | refine | "
-            "total (s) | peak RSS (MB) | RRE (°) |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+            "total (s) | peak RSS (MB) after parse / preprocess / end | RRE (°) |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in res["rows"]:
         t = r["timings_ms"]
         rows.append(f"| {r['points_per_cloud']:,} | {r['upload_mb_per_cloud']} | " +
                     " | ".join(f"{t.get(k, 0) / 1000:.2f}" for k in ("parse", "preprocess", "backbone", "denoise",
                                                                       "pose", "refine")) +
-                    f" | {r['total_ms_with_parse'] / 1000:.2f} | {r['peak_rss_mb']:.0f} | {r['rre_deg']:.2f} |")
+                    f" | {r['total_ms_with_parse'] / 1000:.2f} | {_peaks(r)} | {r['rre_deg']:.2f} |")
     m = res["meta"]
     rows += ["", f"`{m['command']}` — {res['rows'][0]['data']}, resampled; {m['machine']}, {m['ort_threads']} ORT "
              "threads; stage times in seconds, one fresh process per size."]

@@ -5,7 +5,8 @@
 Clouds: the real 3DMatch pair (cloud_bin_1 -> cloud_bin_0, ../shared/data/real) resampled to n points per
 cloud (with replacement, 3 mm jitter; above its native ~260 k points that is a denser scan of the same room),
 sent through the whole in-process request path: binary PLY bytes -> parse -> pipeline (default settings).
-Each size runs in a fresh subprocess so its peak RSS (ru_maxrss) is its own. Without the real data, a
+Each size runs in a fresh subprocess so its peak RSS (ru_maxrss) is its own; ``peak_rss_mb_by_stage`` is the
+peak reached by the end of each stage (parse, preprocess, backbone, denoise, pose, refine). Without the real data, a
 synthetic held-out scene is used instead (the JSON says which).
 """
 from __future__ import annotations
@@ -66,7 +67,15 @@ def one(n: int, model_dir: Path, threads: int) -> dict[str, Any]:
     src = parse_cloud(bs, "s.ply")
     ref = parse_cloud(br, "r.ply")
     parse_ms = (time.perf_counter() - t0) * 1000
-    res = pipe.register(src, ref)
+    peak: dict[str, float] = {"parse": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    cur = ["parse"]
+
+    def progress(stage: str, done: int, total: int) -> None:   # peak RSS when each stage has finished
+        if stage != cur[0]:
+            peak[cur[0]] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+            cur[0] = stage
+    res = pipe.register(src, ref, progress=progress)
+    peak[cur[0]] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     rre = rotation_error_deg(res.transformation[:3, :3], gt[:3, :3])
     rte = float(np.linalg.norm(res.transformation[:3, 3] - gt[:3, 3]))
     return {"points_per_cloud": n, "upload_mb_per_cloud": round(len(bs) / 2**20, 2), "data": source,
@@ -74,6 +83,7 @@ def one(n: int, model_dir: Path, threads: int) -> dict[str, Any]:
             "total_ms_with_parse": round(parse_ms + res.timings_ms["total"], 1),
             "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
             "rss_after_load_mb": round(rss0, 1),
+            "peak_rss_mb_by_stage": {k: round(v, 1) for k, v in peak.items()},
             "num_superpoints": res.num_superpoints, "rre_deg": round(rre, 3), "rte_m": round(rte, 4)}
 
 
@@ -128,7 +138,10 @@ def plot(res: dict[str, Any], path: Path) -> None:
     a.set_ylabel("seconds (stacked stages)")
     a.legend(fontsize=7)
     a.set_title("time per request stage")
-    b.plot(n, [r["peak_rss_mb"] for r in rows], "o-")
+    for st in ("parse", "preprocess", "denoise"):
+        b.plot(n, [r.get("peak_rss_mb_by_stage", {}).get(st, np.nan) for r in rows], "o--", label=f"after {st}")
+    b.plot(n, [r["peak_rss_mb"] for r in rows], "o-", label="end of request")
+    b.legend(fontsize=7)
     b.set_xscale("log")
     b.set_xlabel("points per cloud")
     b.set_ylabel("peak RSS (MB)")
