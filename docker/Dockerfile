@@ -1,5 +1,5 @@
 # diffreg service image: the committed ONNX artifacts + the `service` extra (no torch), non-root.
-# Build from the repository root:  docker build -f docker/Dockerfile -t diffreg:0.1.0 .
+# Build from the repository root:  docker build -f docker/Dockerfile -t diffreg:0.2.0 .
 # Another model folder under artifacts/:  --build-arg MODEL=diffreg-pc2pc-X.Y.Z  (the folder is named only here;
 # compose, deploy/k8s and the tests take the path from this ARG or from the image's DIFFREG_MODEL_DIR)
 FROM python:3.11-slim AS build
@@ -10,7 +10,7 @@ RUN python -m venv /opt/venv && /opt/venv/bin/pip install --no-cache-dir --upgra
  && /opt/venv/bin/pip install --no-cache-dir '.[service]'
 
 FROM python:3.11-slim
-ARG MODEL=diffreg-pc2pc-0.1.0
+ARG MODEL=diffreg-pc2pc-0.2.0
 RUN useradd --system --uid 10001 --home /app diffreg
 WORKDIR /app
 COPY --from=build /opt/venv /opt/venv

@@ -17,7 +17,7 @@ services:
     build:
       context: ..
       dockerfile: docker/Dockerfile
-    image: diffreg:0.1.0
+    image: diffreg:0.2.0
     command: ["python", "-m", "service", "--host", "0.0.0.0", "--port", "8000"]
     environment:
       DIFFREG_ORT_THREADS: "1"

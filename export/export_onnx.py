@@ -1,7 +1,7 @@
 """Export a checkpoint to ``backbone.onnx`` + ``denoiser.onnx`` + ``manifest.json``.
 
-    python export/export_onnx.py --checkpoint models/checkpoints/diffreg-pc2pc-0.1.0.pt \
-        --out artifacts/diffreg-pc2pc-0.1.0
+    python export/export_onnx.py --checkpoint models/checkpoints/diffreg-pc2pc-0.2.0.pt \
+        --out artifacts/diffreg-pc2pc-0.2.0
     python export/export_onnx.py --tiny-random --out tests/golden/tiny   # golden test artifacts
 
 Steps, all in a staging folder that replaces ``--out`` only when every one passed: export with named I/O and

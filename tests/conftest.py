@@ -10,7 +10,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 GOLDEN = ROOT / "tests" / "golden" / "tiny"
 REAL = (ROOT.parent / "shared" / "data" / "real").resolve()
-TRAINED = ROOT / "artifacts" / "diffreg-pc2pc-0.1.0"
+TRAINED = ROOT / "artifacts" / "diffreg-pc2pc-0.2.0"
 
 
 @pytest.fixture

@@ -10,4 +10,4 @@ resources:
 # Push it to a registry the cluster pulls from and set newName, e.g. newName: registry.example/diffreg
 images:
   - name: diffreg
-    newTag: 0.1.0
+    newTag: 0.2.0

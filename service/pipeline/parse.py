@@ -1181,6 +1181,8 @@ def _parse_npy(buf: bytes | bytearray, ctx: _Ctx) -> np.ndarray:
     eff, n = _npy_rows(shape, dtype, ctx, "the NPY array")
     ctx.check_declared(n, f"the NPY header (shape {tuple(shape)})")
     offset = fp.tell()
+    if any(int(d) > np.iinfo(np.intp).max for d in eff):   # e.g. (0, 2**170): numpy cannot even reshape it
+        raise ctx.bad(f"the NPY header declares shape {tuple(shape)}, with a dimension numpy cannot index")
     count = math.prod(eff)
     need = count * dtype.itemsize
     avail = len(buf) - offset

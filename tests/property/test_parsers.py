@@ -289,3 +289,13 @@ def test_pcd_binary_compressed_honours_the_decompression_limit():
     assert len(data) < 2**20
     with pytest.raises(TooLarge):
         parse_cloud(data, "a.pcd", max_decompressed_bytes=8 * 2**20)
+
+
+def test_npy_with_a_dimension_numpy_cannot_index_is_a_clear_error(monkeypatch):
+    """Found by bench/reliability.py (atheris, npy target): the shape (0, 2**170) escaped to the safety net."""
+    from service.pipeline import parse as parse_mod
+    monkeypatch.setattr(parse_mod, "_SAFETY_NET", False)
+    body = b"{'descr': '<i2', 'fortran_order': False, 'shape': (0, " + b"2" * 53 + b"), }"
+    head = b"\x93NUMPY\x01\x00" + len(body + b"\n").to_bytes(2, "little") + body + b"\n"
+    with pytest.raises(BadInput, match="cannot index"):
+        parse_cloud(head + b"\x00" * 64, "a.npy")
