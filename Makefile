@@ -42,7 +42,7 @@ train: install-dev                ## regenerate data, train the committed model 
 
 export: install-dev               ## checkpoint -> ONNX graphs + manifest (with parity check) + calibration
 	$(BIN)/python export/export_onnx.py --checkpoint $(CKPT) --out $(MODEL) \
-	  --set pose.ransac_iterations=50000 --set pose.min_confidence=0.0
+	  --set pose.ransac_iterations=50000 --set pose.min_confidence=0.0 --set diffusion.num_inference_steps=1
 	$(BIN)/python export/calibrate.py --model-dir $(MODEL)
 
 golden: install-dev               ## regenerate the tiny golden test artifacts (review the diff like code)

@@ -166,14 +166,17 @@ def export(model: DiffReg, cfg: DiffRegConfig, out: Path, source: str) -> dict[s
 
 
 def apply_overrides(cfg: DiffRegConfig, items: list[str]) -> DiffRegConfig:
-    """``pose.key=value`` overrides (only the pose section: it is read by the service, not baked into graphs)."""
+    """``pose.key=value`` and ``diffusion.num_inference_steps=S`` overrides: values the service reads, never
+    baked into the graphs (the default DDIM schedule is written to the manifest from S)."""
     d = cfg.to_dict()
     for item in items:
         key, _, value = item.partition("=")
         section, _, name = key.partition(".")
-        if section != "pose" or name not in d["pose"]:
-            raise SystemExit(f"--set {item!r}: only pose.<key> with key in {sorted(d['pose'])}")
-        d["pose"][name] = type(d["pose"][name])(value)
+        ok = (section == "pose" and name in d["pose"]) or (section, name) == ("diffusion", "num_inference_steps")
+        if not ok:
+            raise SystemExit(f"--set {item!r}: only diffusion.num_inference_steps or pose.<key> with key in "
+                             f"{sorted(d['pose'])}")
+        d[section][name] = type(d[section][name])(value)
     return DiffRegConfig.from_dict(d)
 
 
@@ -182,8 +185,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--checkpoint", type=Path, help="torch checkpoint written by models.train")
     ap.add_argument("--tiny-random", action="store_true", help="random-init tiny config, seed 0 (golden tests)")
     ap.add_argument("--out", type=Path, required=True)
-    ap.add_argument("--set", action="append", default=[], metavar="pose.KEY=VALUE",
-                    help="override a service-side pose parameter (no effect on the graphs), e.g. pose.ransac_iterations=50000")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="override a service-side parameter (no effect on the graphs), e.g. pose.ransac_iterations=50000 "
+                         "or diffusion.num_inference_steps=1 (the default DDIM steps)")
     args = ap.parse_args(argv)
     if args.tiny_random:
         torch.manual_seed(0)
