@@ -578,7 +578,10 @@ def test_read_only_model_dir_and_no_files_written(tmp_path):
 @pytest.mark.parametrize("kind", ["read-only", "full"])
 def test_full_or_read_only_tmp(tmp_path, kind):
     """/tmp and /var/tmp are a read-only, or a full, tmpfs (a read-only root file system without a tmpfs, or
-    a full disk): JSON and small multipart registrations still answer 200."""
+    a full disk): JSON and multipart registrations, small and big, still answer 200."""
+    for p in (ROOT, Path(sys.executable)):
+        if str(p.resolve()).startswith(("/tmp/", "/var/tmp/")):
+            pytest.skip(f"{p} lives under /tmp, which this test replaces with a tmpfs")
     if kind == "read-only":
         setup = "mount -t tmpfs -o ro,size=16k tmpfs /tmp && mount -t tmpfs -o ro,size=16k tmpfs /var/tmp"
     else:
@@ -592,6 +595,5 @@ def test_full_or_read_only_tmp(tmp_path, kind):
     detail = statuses.pop("_big_detail")
     big = statuses.pop("register-multipart-big")
     assert set(statuses.values()) <= {200, 202}, (statuses, srv.log_tail())
-    if big != 200:
-        pytest.xfail(f"REPORTED: a multipart file part over 1 MiB needs a writable temp dir (Starlette spools it "
-                     f"to disk although the body is already in memory) -> {big}: {detail[:200]}")
+    # fixed: multipart parts are no longer spooled to a temporary file (service/routes.py)
+    assert big == 200, f"a multipart file part over 1 MiB needs a writable temp dir -> {big}: {detail[:200]}"
