@@ -28,22 +28,14 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from models.data.trust_pairs import random_motion  # noqa: E402
 from service.pipeline import DEFAULT_HYPOTHESES, RegistrationPipeline  # noqa: E402
 from service.pipeline.parse import parse_cloud  # noqa: E402
 from service.pipeline.pose import apply_transform, rotation_error_deg  # noqa: E402
+from service.settings import DEFAULT_MODEL_DIR  # noqa: E402
 
 REAL = ROOT.parent / "shared" / "data" / "real" / "3dmatch_redkitchen"
 RRE_MAX, RTE_MAX, INLIER_DIST = 15.0, 0.3, 0.1
-
-
-def random_motion(rng: np.random.Generator, max_t: float = 2.0) -> np.ndarray:
-    """Uniform rotation and a translation of up to max_t: -> (4, 4)."""
-    from models.data.synthetic import random_rotation
-    t = np.eye(4)
-    t[:3, :3] = random_rotation(rng)
-    d = rng.normal(size=3)
-    t[:3, 3] = d / np.linalg.norm(d) * rng.uniform(0, max_t)
-    return t
 
 
 def real_pairs(rng: np.random.Generator, motions: int) -> list[dict[str, Any]]:
@@ -155,7 +147,7 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--model-dir", type=Path, default=None, help="default: the service default model")
+    ap.add_argument("--model-dir", type=Path, default=DEFAULT_MODEL_DIR, help="default: the service's")
     ap.add_argument("--pairs-per-split", type=int, default=100)
     ap.add_argument("--num-steps", type=int, default=None, help="DDIM steps (default: the model's)")
     ap.add_argument("--hypotheses", type=int, default=DEFAULT_HYPOTHESES, help="K DDIM chains per pair")
@@ -165,9 +157,6 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "rigid.json")
     args = ap.parse_args()
 
-    if args.model_dir is None:
-        from service.settings import DEFAULT_MODEL_DIR
-        args.model_dir = DEFAULT_MODEL_DIR
     pipe = RegistrationPipeline.load(args.model_dir, threads=args.threads)
     methods: dict[str, Callable[[dict[str, Any]], dict[str, Any]]] = {
         "diffreg": run_diffreg(pipe, args.num_steps, args.hypotheses)}

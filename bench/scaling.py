@@ -26,6 +26,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 REAL = ROOT.parent / "shared" / "data" / "real" / "3dmatch_redkitchen"
+from service.settings import DEFAULT_MODEL_DIR  # noqa: E402
+
 SIZES = (10_000, 50_000, 200_000, 500_000, 1_000_000, 2_000_000)
 
 
@@ -89,15 +91,12 @@ def one(n: int, model_dir: Path, threads: int) -> dict[str, Any]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--model-dir", type=Path, default=None, help="default: the service's DIFFREG_MODEL_DIR default")
+    ap.add_argument("--model-dir", type=Path, default=DEFAULT_MODEL_DIR, help="default: the service's")
     ap.add_argument("--sizes", type=int, nargs="*", default=list(SIZES))
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "scaling.json")
     ap.add_argument("--child", type=int, help=argparse.SUPPRESS)
     args = ap.parse_args()
-    if args.model_dir is None:
-        from service.settings import DEFAULT_MODEL_DIR
-        args.model_dir = DEFAULT_MODEL_DIR
     if args.child:
         print(json.dumps(one(args.child, args.model_dir, args.threads)))
         return

@@ -24,11 +24,12 @@ sys.path.insert(0, str(ROOT / "bench"))
 from rigid import REAL, errors, real_pairs, run_diffreg, summarise, synthetic_pairs  # noqa: E402
 
 from service.pipeline import RegistrationPipeline  # noqa: E402
+from service.settings import DEFAULT_MODEL_DIR  # noqa: E402
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--model-dir", type=Path, default=None)
+    ap.add_argument("--model-dir", type=Path, default=DEFAULT_MODEL_DIR, help="default: the service's")
     ap.add_argument("--pairs-per-split", type=int, default=40)
     ap.add_argument("--real-motions", type=int, default=4)
     ap.add_argument("--steps", type=int, nargs="*", default=[1, 2, 5, 10, 20])
@@ -36,9 +37,6 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "steps.json")
     args = ap.parse_args()
-    if args.model_dir is None:
-        from service.settings import DEFAULT_MODEL_DIR
-        args.model_dir = DEFAULT_MODEL_DIR
     pipe = RegistrationPipeline.load(args.model_dir, threads=args.threads)
     rng = np.random.default_rng(2026)
     splits: dict[str, list[dict[str, Any]]] = {}

@@ -29,11 +29,12 @@ from models.data.synthetic import TEST_SEEDS  # noqa: E402
 from models.data.trust_pairs import is_correct, trust_pairs  # noqa: E402
 from service.pipeline import RegistrationPipeline  # noqa: E402
 from service.pipeline.trust import auroc, reliability  # noqa: E402
+from service.settings import DEFAULT_MODEL_DIR  # noqa: E402
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--model-dir", type=Path, default=None)
+    ap.add_argument("--model-dir", type=Path, default=DEFAULT_MODEL_DIR, help="default: the service's")
     ap.add_argument("--pairs", type=int, default=150)
     ap.add_argument("--non-overlap", type=float, default=0.2)
     ap.add_argument("--seed-offset", type=int, default=500, help="first TEST_SEEDS scene, relative")
@@ -41,9 +42,6 @@ def main() -> None:
     ap.add_argument("--no-open3d", action="store_true")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "trust.json")
     args = ap.parse_args()
-    if args.model_dir is None:
-        from service.settings import DEFAULT_MODEL_DIR
-        args.model_dir = DEFAULT_MODEL_DIR
     pipe = RegistrationPipeline.load(args.model_dir, threads=args.threads)
     if pipe.calibration is None:
         sys.exit(f"{args.model_dir} has no calibration.json: run export/calibrate.py first")

@@ -11,9 +11,11 @@ from typing import Any, Iterable
 import numpy as np
 
 from models.data.synthetic import make_scene_fragments, random_rotation, sample_pairs
+from service.pipeline.pose import rotation_error_deg
 
 
 def random_motion(rng: np.random.Generator, max_t: float = 2.0) -> np.ndarray:
+    """Uniform rotation and a translation of up to max_t (the benches' motion law): -> (4, 4)."""
     t = np.eye(4)
     t[:3, :3] = random_rotation(rng)
     d = rng.normal(size=3)
@@ -58,6 +60,5 @@ def is_correct(est: np.ndarray, gt: np.ndarray | None, rre_max: float = 15.0, rt
     """The benchmark criterion; a pair without overlap has no correct answer."""
     if gt is None:
         return False
-    c = (np.trace(est[:3, :3].T @ gt[:3, :3]) - 1.0) / 2.0
-    rre = float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+    rre = rotation_error_deg(est[:3, :3], gt[:3, :3])
     return rre < rre_max and float(np.linalg.norm(est[:3, 3] - gt[:3, 3])) < rte_max

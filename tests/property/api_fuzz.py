@@ -30,7 +30,6 @@ from typing import Any, Iterable
 import numpy as np
 
 KNOWN_ISSUES: dict[str, str] = {}   # none open; fixed so far: problem+json undocumented, 405 without Allow
-PROBLEM = "application/problem+json"
 
 
 @dataclass
@@ -103,17 +102,6 @@ def _excluded_checks() -> list[Any]:
     from schemathesis.specs.openapi import checks as oc
 
     return [oc.positive_data_acceptance, sc.max_response_time]
-
-
-def _relabelled(response: Any) -> Any:
-    """The same response with content-type application/json, so that the Problem schema is checked."""
-    from schemathesis.core.transport import Response
-
-    headers = {k: list(v) for k, v in response.headers.items()}
-    headers["content-type"] = ["application/json"]
-    return Response(status_code=response.status_code, headers=headers, content=response.content,
-                    request=response.request, elapsed=response.elapsed, verify=response.verify,
-                    message=response.message, http_version=response.http_version, encoding=response.encoding)
 
 
 def _known_issue(failure: Any) -> str | None:
