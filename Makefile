@@ -47,6 +47,7 @@ export: install-dev               ## checkpoint -> ONNX graphs + manifest (with 
 
 golden: install-dev               ## regenerate the tiny golden test artifacts (review the diff like code)
 	$(BIN)/python export/export_onnx.py --tiny-random --out tests/golden/tiny
+	$(BIN)/python export/export_onnx.py --tiny-random --variant nonrigid --out tests/golden/tiny-nonrigid
 	$(BIN)/python tests/golden/make_cases.py
 
 bench: install-dev                ## every benchmark -> bench/results/*.json + png, then the README tables

@@ -93,23 +93,37 @@ def run_diffreg(pipe: RegistrationPipeline, num_steps: int | None, num_hypothese
     return run
 
 
+def fpfh_features(pts: np.ndarray, voxel: float) -> tuple[Any, Any]:
+    """Open3D's recipe: voxel grid, normals at 2 voxels, FPFH at 5 voxels: -> (PointCloud, Feature)."""
+    import open3d as o3d
+    reg = o3d.pipelines.registration
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    pc = pc.voxel_down_sample(voxel)
+    pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel, max_nn=30))
+    f = reg.compute_fpfh_feature(pc, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100))
+    return pc, f
+
+
+def mutual_feature_nn(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Mutual nearest neighbours in feature space: (n, d), (m, d) -> (K, 2) [i, j].
+
+    Brute force: FPFH sets hold many identical vectors, and scipy's cKDTree overflowed its stack on one."""
+    d2 = (a * a).sum(1)[:, None] + (b * b).sum(1)[None, :] - 2.0 * a @ b.T        # (n, m)
+    j, i = d2.argmin(axis=1), d2.argmin(axis=0)
+    mutual = np.where(i[j] == np.arange(len(a)))[0]
+    return np.stack([mutual, j[mutual]], 1)
+
+
 def run_open3d(icp: bool, voxel: float = 0.05) -> Callable[[dict[str, Any]], dict[str, Any]]:
     """Open3D's documented global registration recipe (FPFH + RANSAC on features), optional point-to-plane ICP."""
     import open3d as o3d
     reg = o3d.pipelines.registration
 
-    def prep(pts: np.ndarray) -> tuple[Any, Any]:
-        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
-        pc = pc.voxel_down_sample(voxel)
-        pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel, max_nn=30))
-        f = reg.compute_fpfh_feature(pc, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100))
-        return pc, f
-
     def run(p: dict[str, Any]) -> dict[str, Any]:
         o3d.utility.random.seed(0)
         t0 = time.perf_counter()
-        s, fs = prep(p["src"])
-        r, fr = prep(p["ref"])
+        s, fs = fpfh_features(p["src"], voxel)
+        r, fr = fpfh_features(p["ref"], voxel)
         res = reg.registration_ransac_based_on_feature_matching(
             s, r, fs, fr, True, 1.5 * voxel, reg.TransformationEstimationPointToPoint(False), 3,
             [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * voxel)],
@@ -121,12 +135,7 @@ def run_open3d(icp: bool, voxel: float = 0.05) -> Callable[[dict[str, Any]], dic
             T, fitness, rmse = np.asarray(ri.transformation).copy(), float(ri.fitness), float(ri.inlier_rmse)
         dt = time.perf_counter() - t0
         # inlier ratio of the feature correspondences (mutual nearest FPFH neighbours)
-        # brute force: FPFH sets hold many identical vectors, and scipy's cKDTree overflowed its stack on one
-        a, b = np.asarray(fs.data).T, np.asarray(fr.data).T
-        d2 = (a * a).sum(1)[:, None] + (b * b).sum(1)[None, :] - 2.0 * a @ b.T        # (n_s, n_r)
-        j, i = d2.argmin(axis=1), d2.argmin(axis=0)
-        mutual = np.where(i[j] == np.arange(len(a)))[0]
-        corr = np.stack([mutual, j[mutual]], 1)
+        corr = mutual_feature_nn(np.asarray(fs.data).T, np.asarray(fr.data).T)
         ir = inlier_ratio(np.asarray(s.points), np.asarray(r.points), corr, p["gt"])
         return {"T": T, "time_s": dt, "ir": ir, "fitness": fitness, "inlier_rmse": rmse}
     return run

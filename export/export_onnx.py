@@ -3,6 +3,7 @@
     python export/export_onnx.py --checkpoint models/checkpoints/diffreg-pc2pc-0.2.0.pt \
         --out artifacts/diffreg-pc2pc-0.2.0
     python export/export_onnx.py --tiny-random --out tests/golden/tiny   # golden test artifacts
+    python export/export_onnx.py --tiny-random --variant nonrigid --out tests/golden/tiny-nonrigid
 
 Steps, all in a staging folder that replaces ``--out`` only when every one passed: export with named I/O and
 dynamic ``num_src`` / ``num_ref`` axes, write ``diffreg.*`` metadata, ``onnx.checker``, torch-vs-ORT parity
@@ -33,7 +34,7 @@ import torch  # noqa: E402
 
 from export.graphs import (BACKBONE_INPUTS, BACKBONE_OUTPUTS, DENOISER_INPUTS, DENOISER_OUTPUTS,  # noqa: E402
                            BackboneGraph, DenoiserGraph, example_inputs)
-from models.config import DiffRegConfig, tiny_config  # noqa: E402
+from models.config import DiffRegConfig, nonrigid_config, tiny_config  # noqa: E402
 from models.model import DiffReg  # noqa: E402
 from models.schedule import alpha_bar_schedule, inference_timesteps  # noqa: E402
 
@@ -172,10 +173,11 @@ def apply_overrides(cfg: DiffRegConfig, items: list[str]) -> DiffRegConfig:
     for item in items:
         key, _, value = item.partition("=")
         section, _, name = key.partition(".")
-        ok = (section == "pose" and name in d["pose"]) or (section, name) == ("diffusion", "num_inference_steps")
+        ok = (section in ("pose", "flow") and name in d[section]) or \
+            (section, name) == ("diffusion", "num_inference_steps")
         if not ok:
-            raise SystemExit(f"--set {item!r}: only diffusion.num_inference_steps or pose.<key> with key in "
-                             f"{sorted(d['pose'])}")
+            raise SystemExit(f"--set {item!r}: only diffusion.num_inference_steps, pose.<key> with key in "
+                             f"{sorted(d['pose'])} or flow.<key> with key in {sorted(d['flow'])}")
         d[section][name] = type(d[section][name])(value)
     return DiffRegConfig.from_dict(d)
 
@@ -184,6 +186,8 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", type=Path, help="torch checkpoint written by models.train")
     ap.add_argument("--tiny-random", action="store_true", help="random-init tiny config, seed 0 (golden tests)")
+    ap.add_argument("--variant", choices=("pc2pc", "nonrigid"), default="pc2pc",
+                    help="with --tiny-random: the tiny config of this variant")
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="override a service-side parameter (no effect on the graphs), e.g. pose.ransac_iterations=50000 "
@@ -192,6 +196,11 @@ def main(argv: list[str] | None = None) -> None:
     if args.tiny_random:
         torch.manual_seed(0)
         cfg = tiny_config()
+        if args.variant == "nonrigid":
+            nr = nonrigid_config()
+            cfg = DiffRegConfig.from_dict({**cfg.to_dict(), "model_name": "diffreg-nonrigid-tiny", "variant": "nonrigid",
+                                           "preprocess": nr.to_dict()["preprocess"],
+                                           "matching": nr.to_dict()["matching"], "pose": nr.to_dict()["pose"]})
         model, source = DiffReg(cfg), "random-init(seed=0)"
     elif args.checkpoint:
         from models.train import load_model

@@ -52,6 +52,7 @@ class DenoiserConfig:
 class MatchingConfig:
     sinkhorn_iterations: int = 3       # official value; the plan is not fully doubly stochastic (deliberate)
     init_bin_score: float = 1.0
+    noise: Literal["rigid", "deformable"] = "rigid"   # paper eq. (4): rigid f_eps noise, or Gaussian + sigmoid
     noise_scale: float = 1.5           # rigid noise f_eps(e) = sign(e) * frac(|e|) * noise_scale
     topk_factor: float = 1.0           # K = topk_factor * max(N, M) entries for the weighted Procrustes
     power_iterations: int = 12         # repeated squarings of Horn's 4x4 matrix (rotation without SVD)
@@ -77,16 +78,26 @@ class PoseConfig:
 
 
 @dataclass(frozen=True)
+class FlowConfig:
+    """Non-rigid output (variant "nonrigid"): correspondences from the last plan, dense flow from anchors."""
+
+    match_threshold: float = 0.1       # plan mass of a mutual-max entry to count as a correspondence
+    knn: int = 3                       # anchors per point in the inverse-distance interpolation (official: 3)
+    max_anchor_distance: float = 0.1   # m; farther anchors get no weight (official NFMR rule)
+
+
+@dataclass(frozen=True)
 class DiffRegConfig:
     model_name: str = "diffreg-pc2pc"
     version: str = "0.2.0"
-    variant: Literal["pc2pc"] = "pc2pc"
+    variant: Literal["pc2pc", "nonrigid"] = "pc2pc"
     preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
     backbone: BackboneConfig = field(default_factory=BackboneConfig)
     denoiser: DenoiserConfig = field(default_factory=DenoiserConfig)
     matching: MatchingConfig = field(default_factory=MatchingConfig)
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
     pose: PoseConfig = field(default_factory=PoseConfig)
+    flow: FlowConfig = field(default_factory=FlowConfig)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready nested dict (tuples become lists)."""
@@ -115,6 +126,7 @@ _SUB = {
     "matching": MatchingConfig,
     "diffusion": DiffusionConfig,
     "pose": PoseConfig,
+    "flow": FlowConfig,
 }
 
 
@@ -143,4 +155,30 @@ def tiny_config() -> DiffRegConfig:
         backbone=BackboneConfig(hidden_dim=16, feat_dim=24, num_heads=2, blocks=("self", "cross"), rel_dim=8),
         denoiser=DenoiserConfig(feat_dim=24, num_heads=2, blocks=("self", "cross"), time_embed_dim=8),
         diffusion=DiffusionConfig(num_inference_steps=4),
+    )
+
+
+NONRIGID_SCALE = 0.4   # 4DMatch grids are 0.4x the 3DMatch ones (coarse 0.04 vs 0.1 m in the official configs)
+
+
+def nonrigid_config() -> DiffRegConfig:
+    """The 4DMatch-like model: every length of the rigid config times NONRIGID_SCALE, Gaussian + sigmoid noise.
+
+    Lengths only: the backbone inputs are distances divided by ``patch_radius`` and the rotary codes are
+    positions divided by ``rope_voxel``, so a rigid checkpoint sees a shape at this scale exactly as it saw a
+    room 2.5x bigger; that is why the non-rigid model is warm-started from the rigid one.
+    The denoiser keeps the rigid warp: the paper (Sec. 3.3) uses rigid warping for deformable registration
+    too, and without a warp x_t would not reach g_theta at all, so more steps could not change anything.
+    """
+    r, k = PreprocessConfig(), NONRIGID_SCALE
+    return DiffRegConfig(
+        model_name="diffreg-nonrigid", version="0.1.0", variant="nonrigid",
+        preprocess=PreprocessConfig(voxel_size=0.01, feature_voxel=r.feature_voxel * k,
+                                    coarse_voxel=r.coarse_voxel * k, max_superpoints=r.max_superpoints,
+                                    normal_k=r.normal_k, patch_k=r.patch_k, patch_radius=r.patch_radius * k,
+                                    match_radius=r.match_radius * k),
+        backbone=BackboneConfig(rel_sigma=BackboneConfig().rel_sigma * k),
+        denoiser=DenoiserConfig(rope_voxel=DenoiserConfig().rope_voxel * k),
+        matching=MatchingConfig(noise="deformable"),
+        pose=PoseConfig(inlier_threshold=0.04, icp_max_distance=0.02),
     )

@@ -33,8 +33,10 @@ class DenoiserStep(nn.Module):
     """x_t (N, M), t (1,), feats, positions -> x0_pred (N, M), transform_src_to_ref_t (4, 4) (the warp used)."""
 
     def __init__(self, dim: int, num_heads: int, blocks: tuple[str, ...], rope_voxel: float, time_dim: int,
-                 sinkhorn_iterations: int, init_bin_score: float, power_iterations: int) -> None:
+                 sinkhorn_iterations: int, init_bin_score: float, power_iterations: int,
+                 noise: str = "rigid") -> None:
         super().__init__()
+        self.noise = noise
         self.dim, self.rope_voxel, self.time_dim = dim, rope_voxel, time_dim
         self.iters, self.power_iterations = sinkhorn_iterations, power_iterations
         self.bin_score = nn.Parameter(torch.tensor(float(init_bin_score)))
@@ -48,7 +50,10 @@ class DenoiserStep(nn.Module):
              ) -> tuple[torch.Tensor, torch.Tensor]:
         """Pose read off the noisy matrix: (N, M) -> R (3, 3), t (3,). No gradient (a data augmentation)."""
         with torch.no_grad():
-            conf_t = sinkhorn_plan(x_t - x_t.min(), self.bin_score.detach(), self.iters)
+            # rigid noise: the official min-shift; deformable noise: sigmoid (paper eq. (4), E~t = Sigmoid(E_t)),
+            # at training and at inference alike (the official 4DMatch code skips the sigmoid at inference)
+            pre = torch.sigmoid(x_t) if self.noise == "deformable" else x_t - x_t.min()
+            conf_t = sinkhorn_plan(pre, self.bin_score.detach(), self.iters)
             return mutual_max_procrustes(conf_t, src_xyz, ref_xyz, self.power_iterations)
 
     def forward(self, x_t: torch.Tensor, t: torch.Tensor, src_feats: torch.Tensor, ref_feats: torch.Tensor,

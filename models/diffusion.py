@@ -22,6 +22,13 @@ def rigid_noise(shape: tuple[int, ...], generator: torch.Generator | None, scale
     return torch.sign(e) * torch.frac(e.abs()) * scale
 
 
+def make_noise(kind: str, shape: tuple[int, ...], generator: torch.Generator | None, scale: float) -> torch.Tensor:
+    """The forward-process noise n of the variant: "rigid" f_eps, or "deformable" plain N(0, 1)."""
+    if kind == "deformable":
+        return torch.randn(shape, generator=generator)
+    return rigid_noise(shape, generator, scale)
+
+
 def q_sample(x0: torch.Tensor, t: int, alpha_bar: np.ndarray, noise: torch.Tensor) -> torch.Tensor:
     """E_t = sqrt(a_t) E_0 + sqrt(1 - a_t) n: (N, M) -> (N, M)."""
     a = float(alpha_bar[t])
@@ -42,12 +49,12 @@ def ddim_step(alpha_bar: np.ndarray, t: int, t_prev: int, x_t: torch.Tensor, x0_
 
 def ddim_sample(step_fn: Callable[[torch.Tensor, int], torch.Tensor], shape: tuple[int, int],
                 alpha_bar: np.ndarray, timesteps: np.ndarray, noise_scale: float, seed: int,
-                eta: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+                eta: float = 0.0, noise: str = "rigid") -> tuple[torch.Tensor, torch.Tensor]:
     """Loop g_theta over ``timesteps`` (descending, S + 1 values): returns (final x, last x0_pred)."""
     g = torch.Generator().manual_seed(seed)
-    x = rigid_noise(shape, g, noise_scale)
+    x = make_noise(noise, shape, g, noise_scale)
     x0 = x
     for t, t_prev in zip(timesteps[:-1], timesteps[1:]):
         x0 = step_fn(x, int(t))
-        x = ddim_step(alpha_bar, int(t), int(t_prev), x, x0, eta, rigid_noise(shape, g, noise_scale) if eta else None)
+        x = ddim_step(alpha_bar, int(t), int(t_prev), x, x0, eta, make_noise(noise, shape, g, noise_scale) if eta else None)
     return x, x0

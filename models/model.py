@@ -39,5 +39,5 @@ class DiffReg(nn.Module):
         self.backbone = Backbone(b.patch_feat_dim, b.point_feat_dim, b.hidden_dim, b.feat_dim, b.num_heads,
                                  b.blocks, b.rel_dim, b.rel_freqs, b.rel_sigma)
         self.denoiser = DenoiserStep(d.feat_dim, d.num_heads, d.blocks, d.rope_voxel, d.time_embed_dim,
-                                     m.sinkhorn_iterations, m.init_bin_score, m.power_iterations)
+                                     m.sinkhorn_iterations, m.init_bin_score, m.power_iterations, m.noise)
         self.single_pass = SinglePassHead(b.feat_dim, m.sinkhorn_iterations, m.init_bin_score)

@@ -1,6 +1,7 @@
-"""Train the rigid (pc2pc) Diff-Reg model on procedural indoor scans, on CPU.
+"""Train a Diff-Reg model on CPU: rigid (pc2pc, procedural indoor scans) or non-rigid (deforming shapes).
 
     python -m models.train                       # the committed model: generate data, train, checkpoint
+    python -m models.train --variant nonrigid --init models/checkpoints/diffreg-pc2pc-0.2.0.pt
     python -m models.train --resume              # continue from runs/<name>/last.pt
     torchrun --nproc_per_node 2 -m models.train  # DDP (gloo), one process per core
 
@@ -12,6 +13,7 @@ RANSAC on held-out pairs and reports registration recall.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -28,7 +30,7 @@ from tqdm import tqdm
 from models.config import DiffRegConfig
 from models.data.dataset import PairSampler, TrainPair, build_cache
 from models.data.synthetic import TRAIN_SEEDS
-from models.diffusion import ddim_sample, q_sample, rigid_noise
+from models.diffusion import ddim_sample, make_noise, q_sample
 from models.losses import focal_loss, matching_nce
 from models.model import DiffReg
 from models.schedule import alpha_bar_schedule, inference_timesteps
@@ -63,15 +65,15 @@ def backbone_args(b: dict[str, torch.Tensor]) -> tuple[torch.Tensor, ...]:
 class TrainStep(nn.Module):
     """The whole training forward as one module, so DDP sees a single forward per step."""
 
-    def __init__(self, model: DiffReg, alpha_bar: np.ndarray, noise_scale: float) -> None:
+    def __init__(self, model: DiffReg, alpha_bar: np.ndarray, noise_scale: float, noise: str = "rigid") -> None:
         super().__init__()
-        self.model, self.alpha_bar, self.noise_scale = model, alpha_bar, noise_scale
+        self.model, self.alpha_bar, self.noise_scale, self.noise = model, alpha_bar, noise_scale, noise
 
     def forward(self, b: dict[str, torch.Tensor], t: int, g: torch.Generator) -> tuple[torch.Tensor, dict[str, float]]:
         m = self.model
         fs, fr = m.backbone(*backbone_args(b))
         gt = b["gt"]
-        x_t = q_sample(gt, t, self.alpha_bar, rigid_noise(tuple(gt.shape), g, self.noise_scale))
+        x_t = q_sample(gt, t, self.alpha_bar, make_noise(self.noise, tuple(gt.shape), g, self.noise_scale))
         x0, _ = m.denoiser(x_t, torch.tensor([float(t)]), fs, fr, b["src_xyz"], b["ref_xyz"])
         l_diff = focal_loss(x0, gt)
         scores = m.single_pass.scores(fs, fr)
@@ -82,8 +84,8 @@ class TrainStep(nn.Module):
 
 
 @torch.no_grad()
-def register_pair(model: DiffReg, p: TrainPair, cfg: DiffRegConfig, num_steps: int, seed: int = 0) -> np.ndarray:
-    """Torch reference inference (validation and parity): pair -> transform_src_to_ref (4, 4)."""
+def final_plan(model: DiffReg, p: TrainPair, cfg: DiffRegConfig, num_steps: int, seed: int = 0) -> np.ndarray:
+    """Torch reference DDIM sampling: pair -> the last x0_pred (N, M)."""
     b = pair_tensors(p)
     fs, fr = model.backbone(*backbone_args(b))
     ab = alpha_bar_schedule(cfg.diffusion.num_train_timesteps, cfg.diffusion.beta_schedule, cfg.diffusion.cosine_s)
@@ -92,8 +94,13 @@ def register_pair(model: DiffReg, p: TrainPair, cfg: DiffRegConfig, num_steps: i
         return model.denoiser(x, torch.tensor([float(t)]), fs, fr, b["src_xyz"], b["ref_xyz"])[0]
 
     _, x0 = ddim_sample(step, tuple(b["gt"].shape), ab, inference_timesteps(num_steps, cfg.diffusion.num_train_timesteps),
-                        cfg.matching.noise_scale, seed)
-    corr = extract_correspondences(x0.numpy(), cfg.pose.min_confidence)
+                        cfg.matching.noise_scale, seed, noise=cfg.matching.noise)
+    return x0.numpy()
+
+
+def register_pair(model: DiffReg, p: TrainPair, cfg: DiffRegConfig, num_steps: int, seed: int = 0) -> np.ndarray:
+    """Torch reference inference (validation and parity): pair -> transform_src_to_ref (4, 4)."""
+    corr = extract_correspondences(final_plan(model, p, cfg, num_steps, seed), cfg.pose.min_confidence)
     if len(corr) < 3:
         return np.eye(4)
     s = p.src.points_c[corr[:, 0].astype(int)].astype(np.float64)
@@ -102,8 +109,28 @@ def register_pair(model: DiffReg, p: TrainPair, cfg: DiffRegConfig, num_steps: i
     return res.transform_src_to_ref
 
 
+def evaluate_nonrigid(model: DiffReg, pairs: list[TrainPair], cfg: DiffRegConfig, num_steps: int,
+                      inlier_radius: float = 0.04) -> dict[str, float]:
+    """Superpoint-level inlier ratio of the mutual-max correspondences above the flow threshold, and their
+    number per pair (a quick proxy of the 4DMatch IR; bench/nonrigid.py measures the real metrics)."""
+    model.eval()
+    irs, counts = [], []
+    for p in pairs:
+        corr = extract_correspondences(final_plan(model, p, cfg, num_steps), cfg.flow.match_threshold)
+        counts.append(len(corr))
+        if len(corr) and p.src_warped is not None:
+            i, j = corr[:, 0].astype(int), corr[:, 1].astype(int)
+            irs.append(float(np.mean(np.linalg.norm(p.src_warped[i] - p.ref.points_c[j], axis=1) < inlier_radius)))
+        else:
+            irs.append(0.0)
+    model.train()
+    return {"ir": float(np.mean(irs)), "median_correspondences": float(np.median(counts))}
+
+
 def evaluate(model: DiffReg, pairs: list[TrainPair], cfg: DiffRegConfig, num_steps: int) -> dict[str, float]:
     """Registration recall (RRE < 15 deg, RTE < 0.3 m) and median errors on fixed pairs."""
+    if cfg.variant == "nonrigid":
+        return evaluate_nonrigid(model, pairs, cfg, num_steps)
     model.eval()
     rre, rte = [], []
     for p in pairs:
@@ -137,7 +164,9 @@ def load_model(checkpoint: Path) -> tuple[DiffReg, DiffRegConfig]:
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--name", default="pc2pc")
+    ap.add_argument("--variant", choices=("pc2pc", "nonrigid"), default="pc2pc",
+                    help="pc2pc: rigid indoor scans; nonrigid: deforming shapes (4DMatch-like)")
+    ap.add_argument("--name", default=None, help="run folder under runs/ (default: the variant)")
     ap.add_argument("--steps", type=int, default=6000)
     ap.add_argument("--scenes", type=int, default=400, help="training scenes (8 fragments each)")
     ap.add_argument("--lr", type=float, default=1e-3)
@@ -161,22 +190,43 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(args.threads or max(1, (os.cpu_count() or 2) // world))
     # Sinkhorn plans of a trained model are full of tiny probabilities; denormal floats made steps 3x slower
     torch.set_flush_denormal(True)
-    from models.config import tiny_config
-    cfg = tiny_config() if args.tiny else DiffRegConfig()
-    run_dir = ROOT / "runs" / args.name
+    from models.config import nonrigid_config, tiny_config
+    if args.tiny:
+        cfg = tiny_config()
+        if args.variant == "nonrigid":
+            cfg = dataclasses.replace(cfg, variant="nonrigid", preprocess=nonrigid_config().preprocess,
+                                      matching=nonrigid_config().matching)
+    else:
+        cfg = nonrigid_config() if args.variant == "nonrigid" else DiffRegConfig()
+    run_dir = ROOT / "runs" / (args.name or args.variant)
 
     # data: rank 0 builds the cache, the others wait for it
     train_seeds = range(TRAIN_SEEDS.start, TRAIN_SEEDS.start + args.scenes)
-    if rank == 0:
-        build_cache(train_seeds, cfg.preprocess, args.cache / "train", workers=2, desc="training scenes")
-        build_cache(VAL_SEEDS, cfg.preprocess, args.cache / "val", workers=2, desc="validation scenes")
-    if world > 1:
-        dist.barrier()
-    train = PairSampler([args.cache / "train" / f"scene_{s}.npz" for s in train_seeds], cfg.preprocess.match_radius)
+    train: PairSampler
     val_pairs: list[TrainPair] = []
-    if rank == 0:
-        val = PairSampler([args.cache / "val" / f"scene_{s}.npz" for s in VAL_SEEDS], cfg.preprocess.match_radius)
-        val_pairs = val.fixed_pairs(12, 0.1, 0.3) + val.fixed_pairs(12, 0.3, 1.01)
+    if cfg.variant == "nonrigid":
+        from models.data.deform_dataset import DeformPairSampler, build_deform_cache
+        dtrain = build_deform_cache(train_seeds, cfg.preprocess, args.cache / "deform-train", workers=2,
+                                    desc="training sequences") if rank == 0 else []
+        dval = build_deform_cache(VAL_SEEDS, cfg.preprocess, args.cache / "deform-val", workers=2,
+                                  desc="validation sequences") if rank == 0 else []
+        if world > 1:
+            dist.barrier()
+        train = DeformPairSampler(dtrain or build_deform_cache(train_seeds, cfg.preprocess, args.cache / "deform-train"),
+                                  cfg.preprocess.match_radius)
+        if rank == 0:
+            val = DeformPairSampler(dval, cfg.preprocess.match_radius)
+            val_pairs = val.fixed_pairs(12, 0.15, 0.45) + val.fixed_pairs(12, 0.45, 1.01)
+    else:
+        if rank == 0:
+            build_cache(train_seeds, cfg.preprocess, args.cache / "train", workers=2, desc="training scenes")
+            build_cache(VAL_SEEDS, cfg.preprocess, args.cache / "val", workers=2, desc="validation scenes")
+        if world > 1:
+            dist.barrier()
+        train = PairSampler([args.cache / "train" / f"scene_{s}.npz" for s in train_seeds], cfg.preprocess.match_radius)
+        if rank == 0:
+            val = PairSampler([args.cache / "val" / f"scene_{s}.npz" for s in VAL_SEEDS], cfg.preprocess.match_radius)
+            val_pairs = val.fixed_pairs(12, 0.1, 0.3) + val.fixed_pairs(12, 0.3, 1.01)
 
     torch.manual_seed(0)
     model = DiffReg(cfg)
@@ -191,7 +241,7 @@ def main(argv: list[str] | None = None) -> None:
         opt.load_state_dict(ck["optimizer"])
         start = int(ck["step"])
     ab = alpha_bar_schedule(cfg.diffusion.num_train_timesteps, cfg.diffusion.beta_schedule, cfg.diffusion.cosine_s)
-    step_mod: nn.Module = TrainStep(model, ab, cfg.matching.noise_scale)
+    step_mod: nn.Module = TrainStep(model, ab, cfg.matching.noise_scale, cfg.matching.noise)
     if world > 1:
         step_mod = nn.parallel.DistributedDataParallel(step_mod)
     warmup = args.warmup

@@ -19,12 +19,15 @@ from typing import Any
 from service.errors import DiffRegError, ModelContractError
 from service.settings import Settings
 
-MODES = ("rigid",)
+MODES = ("rigid", "nonrigid")
 
 
-def _load(model_dir: str | None, threads: int | None) -> Any:
+def _load(model_dir: str | None, threads: int | None, mode: str = "rigid") -> Any:
     from service.pipeline import RegistrationPipeline
+    from service.pipeline.nonrigid import NonRigidPipeline
     s = Settings()
+    if mode == "nonrigid":
+        return NonRigidPipeline.load(Path(model_dir) if model_dir else s.nonrigid_model_dir, threads or s.ort_threads)
     return RegistrationPipeline.load(Path(model_dir) if model_dir else s.model_dir, threads or s.ort_threads)
 
 
@@ -32,7 +35,7 @@ def cmd_register(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from service.pipeline.parse import parse_cloud
-    from service.schemas import register_response
+    from service.schemas import nonrigid_response, register_response
 
     s = Settings()
     clouds = []
@@ -41,7 +44,7 @@ def cmd_register(args: argparse.Namespace) -> int:
         if not p.is_file():
             raise FileNotFoundError(f"{name}: no such file {path}")
         clouds.append(parse_cloud(p.read_bytes(), p.name, field=name, max_points=s.max_points, min_points=s.min_points))
-    pipe = _load(args.model_dir, args.threads)
+    pipe = _load(args.model_dir, args.threads, args.mode)
     bar = tqdm(total=1, desc="register", unit="step", disable=args.quiet, file=sys.stderr, dynamic_ncols=True)
 
     def progress(stage: str, done: int, total: int) -> None:
@@ -51,19 +54,26 @@ def cmd_register(args: argparse.Namespace) -> int:
         bar.set_postfix_str(stage)
         bar.refresh()
 
+    model = {"name": pipe.manifest.model_name, "version": pipe.manifest.version}
+    rid = f"cli-{uuid.uuid4().hex[:12]}"
     try:
-        result = pipe.register(clouds[0], clouds[1], num_steps=args.num_steps, seed=args.seed,
-                               voxel_size=args.voxel_size, refine=not args.no_refine,
-                               num_hypotheses=args.hypotheses or s.default_hypotheses, progress=progress)
+        if args.mode == "nonrigid":
+            result = pipe.register(clouds[0], clouds[1], num_steps=args.num_steps, seed=args.seed, progress=progress)
+            doc = nonrigid_response(result, model, rid)
+        else:
+            result = pipe.register(clouds[0], clouds[1], num_steps=args.num_steps, seed=args.seed,
+                                   voxel_size=args.voxel_size, refine=not args.no_refine,
+                                   num_hypotheses=args.hypotheses or s.default_hypotheses, progress=progress)
+            doc = register_response(result, model, rid, args.return_steps)
     finally:
         bar.close()
-    doc = register_response(result, {"name": pipe.manifest.model_name, "version": pipe.manifest.version},
-                            f"cli-{uuid.uuid4().hex[:12]}", args.return_steps)
     text = json.dumps(doc, indent=1)
     if args.out:
         Path(args.out).write_text(text + "\n")
         t = doc["transformation"]
-        print(f"wrote {args.out}: fitness {doc['fitness']:.3f}, ambiguity {doc['ambiguity']:.2f}, "
+        quality = (f"fitness {doc['fitness']:.3f}, ambiguity {doc['ambiguity']:.2f}" if args.mode == "rigid" else
+                   f"{doc['num_correspondences']} correspondences, flow supported {doc['flow_supported_ratio']:.2f}")
+        print(f"wrote {args.out}: {quality}, "
               f"{doc['timings_ms']['total']:.0f} ms; transformation rows:", file=sys.stderr)
         for row in t:
             print("  " + " ".join(f"{v: .6f}" for v in row), file=sys.stderr)

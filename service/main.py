@@ -1,6 +1,8 @@
 """App factory and lifespan: wiring only. ``create_app(settings)`` so tests can swap settings."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import json
 import logging
 import re
@@ -21,6 +23,7 @@ from service.execution import Executor
 from service.jobs import JobStore
 from service.metrics import Metrics
 from service.pipeline import RegistrationPipeline
+from service.pipeline.nonrigid import NonRigidPipeline
 from service.routes import router
 from service.security import install_security
 from service.settings import Settings, get_settings
@@ -70,18 +73,26 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.pipeline = RegistrationPipeline.load(settings.model_dir, settings.ort_threads)  # raises on mismatch
         log.info(f"model {app.state.pipeline.manifest.model_name} {app.state.pipeline.manifest.version} "
                  f"loaded from {settings.model_dir}")
+        nr_dir = settings.nonrigid_model_dir
+        if nr_dir is not None and (Path(nr_dir) / "manifest.json").is_file():
+            app.state.nonrigid = NonRigidPipeline.load(nr_dir, settings.ort_threads)   # raises on mismatch
+            log.info(f"mode nonrigid: model {app.state.nonrigid.manifest.model_name} "
+                     f"{app.state.nonrigid.manifest.version} loaded from {nr_dir}")
+        else:
+            log.info(f"mode nonrigid disabled: no manifest.json in {nr_dir}")
         yield
         # uvicorn has stopped accepting and drained in-flight requests (timeout_graceful_shutdown); async jobs
         # that are still queued or running are cancelled at their next step, then the workers are joined
         app.state.jobs.cancel_all()
         app.state.executor.shutdown()
-        app.state.pipeline = None
+        app.state.pipeline = app.state.nonrigid = None
 
     app = FastAPI(title="diffreg", version=__version__, lifespan=lifespan,
                   description="Point cloud registration by diffusion in doubly stochastic matrix space (Diff-Reg), "
                               "served with onnxruntime on CPU.")
     app.state.settings = settings
     app.state.pipeline = None
+    app.state.nonrigid = None
     app.state.metrics = metrics = Metrics()
     app.state.executor = Executor(settings.max_concurrency, settings.max_queue, settings.queue_timeout_s,
                                   on_change=metrics.executor_changed)

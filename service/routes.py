@@ -21,8 +21,10 @@ from service.execution import Busy, Cancelled, CancelToken, Executor
 from service.jobs import JobStore
 from service.metrics import Metrics
 from service.pipeline import Prior, RegistrationPipeline, RegistrationResult
+from service.pipeline.nonrigid import NonRigidPipeline, NonRigidResult
 from service.pipeline.parse import apply_units, check_geometry, parse_cloud, parse_points_json, scale_warning
-from service.schemas import Problem, RegisterJSON, RegisterOptions, RegisterResponse, register_response
+from service.schemas import (NonRigidResponse, Problem, RegisterJSON, RegisterOptions, RegisterResponse,
+                             nonrigid_response, register_response)
 from service.settings import Settings
 
 log = logging.getLogger("diffreg")
@@ -36,6 +38,15 @@ def _pipeline(request: Request) -> RegistrationPipeline:
     return p
 
 
+def _nonrigid(request: Request) -> NonRigidPipeline:
+    _pipeline(request)                                 # not ready yet: 503 as for the rigid mode
+    p = getattr(request.app.state, "nonrigid", None)
+    if p is None:
+        raise BadInput("mode=nonrigid is not available on this server: it has no non-rigid model "
+                       "(DIFFREG_NONRIGID_MODEL_DIR)", field="mode")
+    return p
+
+
 @router.get("/healthz", summary="Liveness: the process answers")
 def healthz() -> dict[str, str]:
     return {"status": "ok"}
@@ -45,12 +56,16 @@ def healthz() -> dict[str, str]:
             responses={503: {"model": Problem}})
 def readyz(request: Request) -> dict[str, Any]:
     p = _pipeline(request)
-    return {"status": "ready", "model": {"name": p.manifest.model_name, "version": p.manifest.version}}
+    nr = getattr(request.app.state, "nonrigid", None)
+    modes = {"rigid": _model_ref(p), **({"nonrigid": _model_ref(nr)} if nr is not None else {})}
+    return {"status": "ready", "model": _model_ref(p), "modes": modes}
 
 
 @router.get("/models", summary="Manifest metadata of the loaded model(s)")
 def models(request: Request) -> dict[str, Any]:
-    return {"models": [_pipeline(request).info()]}
+    nr = getattr(request.app.state, "nonrigid", None)
+    return {"models": [{"mode": "rigid", **_pipeline(request).info()},
+                       *([{"mode": "nonrigid", **nr.info()}] if nr is not None else [])]}
 
 
 async def _read_body(request: Request, limit: int) -> bytes:
@@ -165,13 +180,15 @@ def _validation_detail(e: ValidationError) -> str:
     return "; ".join(parts)
 
 
-REGISTER_DOC = """Register two point clouds (rigid).
+REGISTER_DOC = """Register two point clouds: rigid (default) or, with `mode=nonrigid`, a deforming pair.
 
 Send **multipart/form-data** with files `source` and `target` (PLY ascii/binary, PCD, XYZ/TXT/CSV, NPY/NPZ;
 gzip allowed; metres) and optional form fields `num_steps`, `seed`, `voxel_size`, `refine`, `num_hypotheses`, `return_steps`;
 or an **application/json** body `{"source": [[x, y, z], ...], "target": [...], ...options}`.
 
-The answer's `transformation` maps source points into the target frame (p_target = R p_source + t)."""
+The answer's `transformation` maps source points into the target frame (p_target = R p_source + t).
+With `mode=nonrigid` the answer also carries `flow` (one vector per source point) and the correspondences it
+was interpolated from; `transformation` is then the best-fit rigid part."""
 
 
 _REGISTER_RESPONSES: dict[int | str, dict[str, Any]] = {
@@ -181,6 +198,8 @@ _REGISTER_RESPONSES: dict[int | str, dict[str, Any]] = {
 _REGISTER_BODY = {"requestBody": {"required": True, "content": {
     "multipart/form-data": {"schema": {"type": "object", "required": ["source", "target"], "properties": {
         "source": {"type": "string", "format": "binary"}, "target": {"type": "string", "format": "binary"},
+        "mode": {"type": "string", "enum": ["rigid", "nonrigid"]}, "return_warped": {"type": "boolean"},
+        "match_threshold": {"type": "number", "minimum": 0, "maximum": 1},
         "num_steps": {"type": "integer", "minimum": 1, "maximum": 100}, "seed": {"type": "integer"},
         "voxel_size": {"type": "number"}, "refine": {"type": "boolean"},
         "units": {"type": "string", "enum": ["m", "cm", "mm"]},
@@ -196,21 +215,24 @@ _REGISTER_BODY = {"requestBody": {"required": True, "content": {
 }}}
 
 
-def _model_ref(pipeline: RegistrationPipeline) -> dict[str, str]:
+def _model_ref(pipeline: RegistrationPipeline | NonRigidPipeline) -> dict[str, str]:
     return {"name": pipeline.manifest.model_name, "version": pipeline.manifest.version}
 
 
-Call = Callable[[CancelToken], RegistrationResult]
+Call = Callable[[CancelToken], RegistrationResult | NonRigidResult]
 
 
 UNIT_M = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 
 
-async def _prepare_call(request: Request) -> tuple[RegistrationPipeline, Call, RegisterOptions, float, list[str]]:
+async def _prepare_call(request: Request) -> tuple[RegistrationPipeline | NonRigidPipeline, Call, RegisterOptions,
+                                                  float, list[str]]:
     """Parse and check the request: -> (pipeline, call(token), options, timeout in seconds, warnings)."""
     settings: Settings = request.app.state.settings
-    pipeline = _pipeline(request)
+    _pipeline(request)
     src, ref, opts = await _parse_request(request, settings)
+    pipeline: RegistrationPipeline | NonRigidPipeline = \
+        _nonrigid(request) if opts.mode == "nonrigid" else _pipeline(request)
     src, ref = apply_units(src, opts.units), apply_units(ref, opts.units)
     warnings = []
     for name, pts in (("source", src), ("target", ref)):
@@ -226,6 +248,19 @@ async def _prepare_call(request: Request) -> tuple[RegistrationPipeline, Call, R
     timeout_s = opts.timeout_ms / 1000.0 if opts.timeout_ms else settings.request_timeout_s
 
     f_m = UNIT_M[opts.units]
+    if isinstance(pipeline, NonRigidPipeline):
+        nonrigid = pipeline
+
+        def call_nonrigid(token: CancelToken) -> NonRigidResult:
+            r = nonrigid.register(src, ref, num_steps=opts.num_steps, seed=opts.seed,
+                                  match_threshold=opts.match_threshold, progress=token.check)
+            r.flow = (r.flow / f_m).astype(np.float32)                     # back in the caller's units
+            r.transformation[:3, 3] /= f_m
+            if opts.return_warped:
+                r.warped_source = src / f_m + r.flow
+            return r
+        return pipeline, call_nonrigid, opts, timeout_s, warnings
+
     init = None
     if opts.init is not None:
         init = np.asarray(opts.init, dtype=np.float64)
@@ -245,14 +280,23 @@ async def _prepare_call(request: Request) -> tuple[RegistrationPipeline, Call, R
     return pipeline, call, opts, timeout_s, warnings
 
 
-def _record(request: Request, result: RegistrationResult) -> None:
+def _record(request: Request, result: RegistrationResult | NonRigidResult) -> None:
     m: Metrics = request.app.state.metrics
     m.observe_stages(result.timings_ms)
-    m.ambiguity.observe(result.ambiguity)
+    if isinstance(result, RegistrationResult):
+        m.ambiguity.observe(result.ambiguity)
+
+
+def _respond(result: RegistrationResult | NonRigidResult, pipeline: RegistrationPipeline | NonRigidPipeline,
+             rid: str, opts: RegisterOptions, warnings: list[str]) -> dict[str, Any]:
+    if isinstance(result, NonRigidResult):
+        return nonrigid_response(result, _model_ref(pipeline), rid, warnings)
+    return register_response(result, _model_ref(pipeline), rid, opts.return_steps, warnings)
 
 
 @router.post("/register", summary="Register two point clouds", description=REGISTER_DOC,
-             response_model=RegisterResponse, response_model_exclude_none=True, responses=_REGISTER_RESPONSES,
+             response_model=RegisterResponse | NonRigidResponse, response_model_exclude_none=True,
+             responses=_REGISTER_RESPONSES,
              openapi_extra=_REGISTER_BODY)
 async def register(request: Request) -> JSONResponse:
     ex: Executor = request.app.state.executor
@@ -268,7 +312,7 @@ async def register(request: Request) -> JSONResponse:
     _record(request, result)
     log.info("registered", extra={"request_id": rid, "timings_ms": result.timings_ms,
                                   "num_superpoints": result.num_superpoints})
-    return JSONResponse(register_response(result, _model_ref(pipeline), rid, opts.return_steps, warnings))
+    return JSONResponse(_respond(result, pipeline, rid, opts, warnings))
 
 
 @router.post("/jobs", status_code=202, summary="Start an async registration (same body as /register)",
@@ -287,8 +331,7 @@ async def create_job(request: Request) -> JSONResponse:
             job.status = "running"
             result = await ex.run(lambda: call(job.token), job.token, wait_forever=True)
             _record(request, result)
-            job.result, job.status = register_response(result, _model_ref(pipeline), rid, opts.return_steps,
-                                                      warnings), "succeeded"
+            job.result, job.status = _respond(result, pipeline, rid, opts, warnings), "succeeded"
         except DiffRegError as e:
             job.status = "cancelled" if isinstance(e, Cancelled) else "failed"
             job.error = {"type": f"https://diffreg.dev/problems/{e.type_}", "title": e.title, "status": e.status,

@@ -8,6 +8,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 if TYPE_CHECKING:
     from service.pipeline import RegistrationResult
+    from service.pipeline.nonrigid import NonRigidResult
 
 EXAMPLE_T = [[1.0, 0.0, 0.0, 0.1], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
 
@@ -16,6 +17,8 @@ class RegisterOptions(BaseModel):
     """Options shared by multipart form fields and the JSON body."""
 
     model_config = ConfigDict(extra="forbid")
+    mode: str = Field("rigid", pattern="^(rigid|nonrigid)$", description="rigid: one 4x4 transformation; "
+                      "nonrigid: correspondences and a dense flow for a deforming source (README: Non-rigid mode)")
     num_steps: int | None = Field(None, ge=1, le=100, description="DDIM steps S (default: the model's, see /models)")
     seed: int = Field(0, ge=0, le=2**32 - 1, description="seed of the initial noise and RANSAC (same seed, same answer)")
     voxel_size: float | None = Field(None, ge=0.005, le=0.5,
@@ -31,6 +34,9 @@ class RegisterOptions(BaseModel):
                                        "server's DIFFREG_DEFAULT_HYPOTHESES, 3)")
 
 
+    return_warped: bool = Field(False, description="mode=nonrigid: also return the warped source (source + flow)")
+    match_threshold: float | None = Field(None, ge=0.0, le=1.0, description="mode=nonrigid: plan mass a mutual-max "
+                                          "entry needs to become a correspondence (default: the model's)")
     dof: int = Field(6, description="6: full rigid; 4: yaw about `gravity` + translation (both clouds "
                      "gravity-aligned); 3: translation only")
     gravity: list[float] | None = Field(None, min_length=3, max_length=3, description="up axis for dof=4 "
@@ -58,6 +64,15 @@ class RegisterOptions(BaseModel):
                 raise ValueError("init must be rigid: orthonormal rotation with det +1 and last row [0, 0, 0, 1]")
         if self.trust_radius is not None and self.init is None:
             raise ValueError("trust_radius needs init")
+        if self.mode == "nonrigid":
+            rigid_only = [k for k, bad in (("dof", self.dof != 6), ("gravity", self.gravity is not None),
+                                           ("init", self.init is not None), ("refine", self.refine is False),
+                                           ("num_hypotheses", (self.num_hypotheses or 1) > 1),
+                                           ("return_steps", self.return_steps)) if bad]
+            if rigid_only:
+                raise ValueError(f"{', '.join(rigid_only)}: rigid-mode option(s), not available with mode=nonrigid")
+        elif self.return_warped or self.match_threshold is not None:
+            raise ValueError("return_warped and match_threshold need mode=nonrigid")
         return self
 
 
@@ -80,6 +95,7 @@ class HypothesisModel(BaseModel):
 
 
 class RegisterResponse(BaseModel):
+    mode: str = Field("rigid", description="the mode that answered")
     transformation: list[list[float]] = Field(..., description="4x4, maps source points into the target frame",
                                               examples=[EXAMPLE_T])
     fitness: float = Field(..., description="share of source points with a target point within 2 x voxel_size")
@@ -109,6 +125,30 @@ class RegisterResponse(BaseModel):
                                   "whether the init itself was the best-supported answer")
     step_transformations: list[list[list[float]]] | None = Field(
         None, description="pose read off x_t at each DDIM step (with return_steps=true)")
+    timings_ms: dict[str, float]
+    model: ModelRef
+    request_id: str
+
+
+class NonRigidResponse(BaseModel):
+    mode: str = Field("nonrigid", description="the mode that answered")
+    correspondences: list[tuple[int, int, float]] = Field(..., description="[source index, target index, confidence]: "
+                                                          "the anchors of the flow (indices into the uploaded clouds)")
+    num_correspondences: int
+    flow: list[list[float]] = Field(..., description="one [dx, dy, dz] per uploaded source point, in the request's "
+                                    "units: source[i] + flow[i] is where that point is in the target")
+    flow_supported_ratio: float = Field(..., description="share of source points with an anchor within "
+                                        "max_anchor_distance; the others take the flow of the rigid part")
+    unsupported_indices: list[int] = Field(..., description="source points whose flow is the rigid part's")
+    warped_source: list[list[float]] | None = Field(None, description="source + flow (with return_warped=true)")
+    transformation: list[list[float]] = Field(..., description="4x4 best-fit rigid part of the motion (RANSAC on the "
+                                              "correspondences), source -> target")
+    rigid_inlier_ratio: float = Field(..., description="share of correspondences the rigid part explains within the "
+                                      "model's inlier threshold: near 1 = almost rigid, low = strong deformation")
+    num_superpoints: dict[str, int]
+    num_steps: int
+    seed: int
+    warnings: list[str] = Field(default_factory=list)
     timings_ms: dict[str, float]
     model: ModelRef
     request_id: str
@@ -147,3 +187,24 @@ def register_response(result: "RegistrationResult", model: dict[str, str], reque
         model=model,
         request_id=request_id,
     ).model_dump(exclude_none=True)
+
+
+def nonrigid_response(result: "NonRigidResult", model: dict[str, str], request_id: str,
+                      warnings: list[str] = ()) -> dict[str, Any]:  # type: ignore[assignment]
+    """The JSON answer of /register with mode=nonrigid (and of its /jobs results)."""
+    unsupported = np.nonzero(~result.flow_support)[0]
+    # a plain dict: pydantic would take seconds on a dense flow of millions of numbers. Its shape is
+    # NonRigidResponse's (tests/service/test_nonrigid.py validates answers against that model).
+    doc: dict[str, Any] = {
+        "mode": "nonrigid",
+        "correspondences": [[int(a), int(b), round(float(c), 6)] for a, b, c in result.correspondences],
+        "num_correspondences": len(result.correspondences),
+        "flow": np.round(result.flow.astype(np.float64), 6).tolist(),
+        "flow_supported_ratio": round(float(result.flow_support.mean()) if len(result.flow_support) else 0.0, 6),
+        "unsupported_indices": unsupported.tolist(),
+        "transformation": result.transformation.tolist(), "rigid_inlier_ratio": round(result.rigid_inlier_ratio, 6),
+        "num_superpoints": result.num_superpoints, "num_steps": result.num_steps, "seed": result.seed,
+        "warnings": list(warnings), "timings_ms": result.timings_ms, "model": dict(model), "request_id": request_id}
+    if result.warped_source is not None:
+        doc["warped_source"] = np.round(result.warped_source, 6).tolist()
+    return doc

@@ -20,7 +20,7 @@ from fastapi.staticfiles import StaticFiles
 from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import UploadFile
 
-from service.errors import DiffRegError
+from service.errors import BadInput, DiffRegError
 from service.pipeline.parse import apply_units
 from service.execution import CancelToken, Executor
 from service.routes import _REGISTER_BODY, _REGISTER_RESPONSES, _parse_request, _prepare_call, _record
@@ -103,6 +103,9 @@ async def register_png(request: Request, width: int = Query(800, ge=64, le=4096,
     try:
         # (pipeline, call, options, timeout_s[, warnings])
         _, call, opts, timeout_s, *rest = await _prepare_call(request)
+        if getattr(opts, "mode", "rigid") != "rigid":
+            raise BadInput("/register.png draws rigid registrations only; send mode=nonrigid to /register",
+                           field="mode")
         units = getattr(opts, "units", "m")
         clouds = _clouds_of(call) or await _reparse(request, units)
     except BaseException:

@@ -96,6 +96,7 @@ class TrainPair:
     transform_src_to_ref: np.ndarray      # (4, 4) float64
     matches: np.ndarray                   # (P, 2) int64 GT superpoint matches
     overlap: float
+    src_warped: np.ndarray | None = None  # (N, 3) non-rigid GT: source superpoints in the target frame
 
 
 def _rotated(ci: CloudInputs, r: np.ndarray) -> CloudInputs:

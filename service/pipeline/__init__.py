@@ -272,8 +272,4 @@ class RegistrationPipeline:
         )
 
     def info(self) -> dict[str, Any]:
-        d = self.manifest.data
-        return {"model_name": d["model_name"], "version": d["version"], "variant": d.get("variant"),
-                "git_commit": d.get("git_commit"), "exported_at": d.get("exported_at"),
-                "graphs": {k: {"file": v["file"], "sha256": v["sha256"]} for k, v in d["graphs"].items()},
-                "config": d["config"], "default_num_steps": len(d["schedule"]["timesteps"]) - 1}
+        return self.manifest.info()

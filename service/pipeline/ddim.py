@@ -63,3 +63,12 @@ def rigid_noise(rng: np.random.Generator, shape: tuple[int, int], scale: float) 
     """The starting x_T: f_eps(e) = sign(e) * frac(|e|) * scale, e ~ N(0, 1), same law as training's noise."""
     e = rng.standard_normal(shape)
     return (np.sign(e) * np.modf(np.abs(e))[0] * scale).astype(np.float32)
+
+
+def initial_noise(kind: str, rng: np.random.Generator, shape: tuple[int, int], scale: float) -> NDArray[np.float32]:
+    """x_T of the variant: "rigid" (f_eps above) or "deformable" (plain N(0, 1), paper eq. (4))."""
+    if kind == "deformable":
+        return rng.standard_normal(shape).astype(np.float32)
+    if kind != "rigid":
+        raise ValueError(f"unknown noise {kind!r}")
+    return rigid_noise(rng, shape, scale)

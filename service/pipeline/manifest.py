@@ -31,6 +31,14 @@ class ModelManifest:
     def version(self) -> str:
         return str(self.data["version"])
 
+    def info(self) -> dict[str, Any]:
+        """What /models shows about this model."""
+        d = self.data
+        return {"model_name": d["model_name"], "version": d["version"], "variant": d.get("variant"),
+                "git_commit": d.get("git_commit"), "exported_at": d.get("exported_at"),
+                "graphs": {k: {"file": v["file"], "sha256": v["sha256"]} for k, v in d["graphs"].items()},
+                "config": d["config"], "default_num_steps": len(d["schedule"]["timesteps"]) - 1}
+
     @classmethod
     def load(cls, model_dir: Path) -> "ModelManifest":
         path = Path(model_dir) / "manifest.json"

@@ -7,7 +7,7 @@ from typing import Callable
 import numpy as np
 from numpy.typing import NDArray
 
-from service.pipeline.ddim import DdimSchedule, ddim_step, rigid_noise
+from service.pipeline.ddim import DdimSchedule, ddim_step, initial_noise
 from service.pipeline.graphs import OrtGraph
 
 
@@ -19,9 +19,10 @@ class SampleResult:
 
 def sample(denoiser: OrtGraph, schedule: DdimSchedule, feats: dict[str, NDArray[np.float32]],
            shape: tuple[int, int], rng: np.random.Generator, noise_scale: float,
-           on_step: Callable[[int, int], None] | None = None) -> SampleResult:
-    """x_T ~ rigid noise, then S steps of x0_pred = g_theta(x_t, t), x_t <- DDIM(x_t, x0_pred)."""
-    x_t = rigid_noise(rng, shape, noise_scale)
+           on_step: Callable[[int, int], None] | None = None, noise: str = "rigid") -> SampleResult:
+    """x_T ~ the variant's noise (manifest config.matching.noise), then S steps of x0_pred = g_theta(x_t, t),
+    x_t <- DDIM(x_t, x0_pred)."""
+    x_t = initial_noise(noise, rng, shape, noise_scale)
     x0_pred = x_t
     warps = []
     t_dtype = denoiser.dtype("t")

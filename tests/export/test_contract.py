@@ -15,7 +15,7 @@ from export.graphs import BACKBONE_INPUTS, BACKBONE_OUTPUTS, DENOISER_INPUTS, DE
 from models.config import DiffRegConfig  # noqa: E402
 from models.schedule import alpha_bar_schedule, inference_timesteps  # noqa: E402
 from service.pipeline import ddim  # noqa: E402
-from tests.conftest import ROOT, TRAINED  # noqa: E402
+from tests.conftest import ROOT, TRAINED, TRAINED_NONRIGID  # noqa: E402
 
 ALLOWED_OPS = {"MatMul", "Gemm", "Add", "Sub", "Mul", "Div", "Relu", "Sigmoid", "Exp", "Log", "Sqrt", "Pow", "Neg",
                "Abs", "ReduceMax", "ReduceMean", "ReduceSum", "ReduceMin", "ReduceLogSumExp", "Softmax", "Concat",
@@ -27,10 +27,8 @@ ALLOWED_OPS = {"MatMul", "Gemm", "Add", "Sub", "Mul", "Div", "Relu", "Sigmoid", 
 
 
 def artifact_dirs() -> list:
-    dirs = [ROOT / "tests" / "golden" / "tiny"]
-    if (TRAINED / "manifest.json").exists():
-        dirs.append(TRAINED)
-    return dirs
+    dirs = [ROOT / "tests" / "golden" / "tiny", ROOT / "tests" / "golden" / "tiny-nonrigid"]
+    return dirs + [d for d in (TRAINED, TRAINED_NONRIGID) if (d / "manifest.json").exists()]
 
 
 @pytest.fixture(params=artifact_dirs(), ids=lambda p: p.name)
@@ -72,9 +70,20 @@ def test_service_timestep_rule_equals_models():
         np.testing.assert_array_equal(ddim.inference_timesteps(s, 1000), inference_timesteps(s, 1000))
 
 
+def _restricted(full: dict, like: dict) -> dict:
+    """``full`` with only the keys ``like`` has (recursively)."""
+    return {k: _restricted(full[k], v) if isinstance(v, dict) else full[k] for k, v in like.items()}
+
+
 def test_config_round_trip(art):
+    """Every key a manifest holds survives from_dict/to_dict; keys added to the config since that export
+    (e.g. matching.noise, flow) take their defaults, which are what that model was trained with."""
     _, man = art
-    assert DiffRegConfig.from_dict(json.loads(json.dumps(man["config"]))).to_dict() == man["config"]
+    full = DiffRegConfig.from_dict(json.loads(json.dumps(man["config"]))).to_dict()
+    assert _restricted(full, man["config"]) == man["config"]
+    assert DiffRegConfig.from_dict(full).to_dict() == full
+    if "noise" not in man["config"]["matching"]:
+        assert full["matching"]["noise"] == "rigid" and man["variant"] == "pc2pc"
     with pytest.raises(ValueError):
         DiffRegConfig.from_dict({**man["config"], "surprise": 1})
 

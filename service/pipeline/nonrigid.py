@@ -1,0 +1,155 @@
+"""NonRigidPipeline: correspondences and a dense flow for a deforming pair (``mode=nonrigid``).
+
+    points -> re-centre (float64) -> preprocess -> backbone.onnx -> DDIM loop (denoiser.onnx + NumPy, Gaussian
+           x_T) -> mutual-max correspondences above flow.match_threshold (anchors) -> flow of EVERY source point
+           by inverse-distance interpolation of the k nearest anchor flows (paper Sec. 3.3; official NFMR rule:
+           anchors farther than flow.max_anchor_distance get no weight) -> best-fit rigid part (RANSAC)
+
+Source points with no anchor within ``max_anchor_distance`` (regions the target does not see) take the flow of
+the best-fit rigid part, so the flow is defined everywhere; ``flow_support`` says which points had anchors.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+from service.errors import ModelContractError
+from service.pipeline import MIN_SUPERPOINTS, Progress, _input_index, _Timer, backbone_feed
+from service.pipeline.ddim import DdimSchedule
+from service.pipeline.manifest import ModelManifest
+from service.pipeline.pose import apply_transform, extract_correspondences, make_transform, ransac_rigid
+from service.pipeline.preprocess import CloudInputs, prepare_cloud
+from service.pipeline.sampler import sample
+
+F64 = NDArray[np.float64]
+FLOW_DEFAULTS = {"match_threshold": 0.1, "knn": 3, "max_anchor_distance": 0.1}
+RIGID_ITERATIONS = 20000
+
+
+def interpolate_flow(points: F64, anchors: F64, anchor_flow: F64, k: int, max_distance: float,
+                     fallback: F64) -> tuple[F64, NDArray[np.bool_]]:
+    """Inverse-distance blend of the k nearest anchor flows; anchors beyond ``max_distance`` get no weight.
+
+    points (n, 3), anchors (a, 3), anchor_flow (a, 3), fallback (n, 3) used where no anchor is close enough
+    -> flow (n, 3), supported (n,) bool."""
+    n = len(points)
+    if len(anchors) == 0:
+        return fallback.copy(), np.zeros(n, dtype=bool)
+    k = min(k, len(anchors))
+    d, idx = cKDTree(anchors).query(points, k=k)
+    d, idx = d.reshape(n, k), idx.reshape(n, k)
+    w = np.where(d <= max_distance, 1.0 / (d + 1e-6), 0.0)                 # (n, k)
+    total = w.sum(1)
+    supported = total > 0
+    flow = fallback.copy()
+    flow[supported] = np.einsum("nk,nkd->nd", w[supported] / total[supported, None], anchor_flow[idx[supported]])
+    return flow, supported
+
+
+@dataclass
+class NonRigidResult:
+    correspondences: F64                 # (K, 3) [source index, target index, confidence] (input indices)
+    flow: NDArray[np.float32]            # (n, 3) per uploaded source point: p + flow = its position in the target
+    flow_support: NDArray[np.bool_]      # (n,) True where anchors were within max_anchor_distance
+    transformation: F64                  # (4, 4) best-fit rigid part, source -> target
+    rigid_inlier_ratio: float            # share of correspondences the rigid part explains (1 = no deformation)
+    num_steps: int
+    seed: int
+    num_superpoints: dict[str, int]
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    warped_source: F64 | None = None     # (n, 3) source + flow, when the caller asks for it
+
+
+class NonRigidPipeline:
+    """Loaded once per process; ``register`` is thread-safe (ORT sessions are)."""
+
+    def __init__(self, manifest: ModelManifest, threads: int) -> None:
+        if manifest.data.get("variant") != "nonrigid":
+            raise ModelContractError(f"{manifest.path}: variant {manifest.data.get('variant')!r}, expected 'nonrigid'")
+        self.manifest = manifest
+        self.config = manifest.config
+        self.flow_cfg = {**FLOW_DEFAULTS, **self.config.get("flow", {})}
+        self.backbone = manifest.open_graph("backbone", threads)
+        self.denoiser = manifest.open_graph("denoiser", threads)
+
+    @classmethod
+    def load(cls, model_dir: Path | str, threads: int = 2) -> "NonRigidPipeline":
+        return cls(ModelManifest.load(Path(model_dir)), threads)
+
+    def _prepare(self, points: F64, field_name: str) -> CloudInputs:
+        from service.errors import BadInput
+        ci = prepare_cloud(points, self.config["preprocess"])
+        if len(ci.points_c) < MIN_SUPERPOINTS:
+            ext = np.ptp(points, axis=0)
+            raise BadInput(f"{field_name}: only {len(ci.points_c)} superpoints at the "
+                           f"{self.config['preprocess']['coarse_voxel']} m grid (cloud extent {ext.round(3).tolist()} m); "
+                           f"need {MIN_SUPERPOINTS}. Is the cloud in metres?", field=field_name)
+        return ci
+
+    def plan(self, src: CloudInputs, ref: CloudInputs, num_steps: int | None, seed: int,
+             tick: Progress, timer: _Timer) -> tuple[NDArray[np.float32], int]:
+        """Backbone once, then the DDIM chain: -> last x0_pred (N, M), S."""
+        tick("backbone", 0, 1)
+        with timer("backbone"):
+            bb = self.backbone.run(**backbone_feed(src, ref))
+        schedule = DdimSchedule.from_manifest(self.manifest.data["schedule"], num_steps)
+        feats = {"src_feats": bb["src_feats"], "ref_feats": bb["ref_feats"],
+                 "src_points_c": src.points_c, "ref_points_c": ref.points_c}
+        tick("denoise", 0, schedule.num_steps)
+        with timer("denoise"):
+            res = sample(self.denoiser, schedule, feats, (len(src.points_c), len(ref.points_c)),
+                         np.random.default_rng([seed, 0]), float(self.config["matching"]["noise_scale"]),
+                         lambda i, n: tick("denoise", i, n), noise=self.config["matching"].get("noise", "rigid"))
+        return res.x0_pred, schedule.num_steps
+
+    def register(self, source: NDArray[np.floating], target: NDArray[np.floating], *, num_steps: int | None = None,
+                 seed: int = 0, match_threshold: float | None = None,
+                 progress: Progress | None = None) -> NonRigidResult:
+        """(n, 3), (m, 3) metres -> NonRigidResult; ``flow`` has one row per uploaded source point."""
+        timer = _Timer()
+        tick: Progress = progress or (lambda stage, done, total: None)
+        tick("preprocess", 0, 1)
+        src64, ref64 = np.asarray(source, np.float64), np.asarray(target, np.float64)
+        c_src, c_ref = src64.mean(0), ref64.mean(0)
+        with timer("preprocess"):
+            src = self._prepare(src64 - c_src, "source")
+            ref = self._prepare(ref64 - c_ref, "target")
+        x0, steps = self.plan(src, ref, num_steps, seed, tick, timer)
+        thr = float(self.flow_cfg["match_threshold"] if match_threshold is None else match_threshold)
+        tick("flow", 0, 1)
+        with timer("flow"):
+            corr = extract_correspondences(x0, thr)                       # mutual maxima above the threshold
+            si, ri = corr[:, 0].astype(np.int64), corr[:, 1].astype(np.int64)
+            p = src.points_c[si].astype(np.float64)
+            q = ref.points_c[ri].astype(np.float64) + (c_ref - c_src)      # target anchors in source-centred frame
+            if len(corr) >= 3:
+                rr = ransac_rigid(p, q, corr[:, 2], float(self.config["pose"]["inlier_threshold"]), RIGID_ITERATIONS,
+                                  np.random.default_rng([seed, 1]))
+                rigid_c, rigid_ratio = rr.transform_src_to_ref, float(rr.inlier_mask.mean())
+            else:
+                rigid_c, rigid_ratio = make_transform(np.eye(3), c_ref - c_src), 0.0
+            pts = src64 - c_src
+            flow, supported = interpolate_flow(pts, p, q - p, int(self.flow_cfg["knn"]),
+                                               float(self.flow_cfg["max_anchor_distance"]),
+                                               apply_transform(rigid_c, pts) - pts)
+            src_idx = _input_index(src, corr[:, 0], cKDTree(src.points_f))
+            ref_idx = _input_index(ref, corr[:, 1], cKDTree(ref.points_f))
+        eye = np.eye(3)
+        # rigid_c maps source-centred points to target points minus c_src: undo both shifts
+        transformation = make_transform(eye, c_src) @ rigid_c @ make_transform(eye, -c_src)
+        timer.ms["total"] = round(sum(timer.ms.values()), 2)
+        return NonRigidResult(
+            correspondences=np.stack([src_idx.astype(np.float64), ref_idx.astype(np.float64), corr[:, 2]], 1)
+            if len(corr) else np.zeros((0, 3)),
+            flow=flow.astype(np.float32), flow_support=supported, transformation=transformation,
+            rigid_inlier_ratio=rigid_ratio, num_steps=steps, seed=seed,
+            num_superpoints={"source": len(src.points_c), "target": len(ref.points_c)}, timings_ms=timer.ms)
+
+    def info(self) -> dict[str, Any]:
+        return self.manifest.info()
