@@ -7,7 +7,7 @@ PORT    ?= 8000
 MODEL   ?= artifacts/diffreg-pc2pc-0.2.0
 CKPT    ?= models/checkpoints/diffreg-pc2pc-0.2.0.pt
 
-.PHONY: serve test test-all train export bench golden install-service install-dev system-deps clean
+.PHONY: serve test test-all train train-nonrigid export export-nonrigid bench golden install-service install-dev system-deps clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -40,6 +40,14 @@ train: install-dev                ## regenerate data, train the committed model 
 	$(BIN)/python -m models.train --name pc2pc --steps 6000 --out runs/pc2pc
 	$(BIN)/python -m models.train --name pc2pc-ft --init runs/pc2pc/last.pt --steps 9000 --lr 6e-4 --val-every 3000
 
+train-nonrigid: install-dev       ## mode=nonrigid: generate 600 deforming sequences, train from the rigid checkpoint
+	$(BIN)/python -m models.train --variant nonrigid --init $(CKPT) --steps 5000 --scenes 600 --lr 6e-4 \
+	  --warmup 200 --val-every 1000 --val-steps 1 --rollout 0.5
+
+export-nonrigid: install-dev      ## non-rigid checkpoint -> artifacts/diffreg-nonrigid-0.1.0 (S=1, tuned threshold)
+	$(BIN)/python export/export_onnx.py --checkpoint models/checkpoints/diffreg-nonrigid-0.1.0.pt \
+	  --out artifacts/diffreg-nonrigid-0.1.0 --set diffusion.num_inference_steps=1 --set flow.match_threshold=0.05
+
 export: install-dev               ## checkpoint -> ONNX graphs + manifest (with parity check) + calibration
 	$(BIN)/python export/export_onnx.py --checkpoint $(CKPT) --out $(MODEL) \
 	  --set pose.ransac_iterations=50000 --set pose.min_confidence=0.0 --set diffusion.num_inference_steps=1
@@ -57,6 +65,7 @@ bench: install-dev                ## every benchmark -> bench/results/*.json + p
 	$(BIN)/python bench/scaling.py
 	$(BIN)/python bench/trust.py
 	$(BIN)/python bench/load.py
+	$(BIN)/python bench/nonrigid.py
 	$(BIN)/python bench/report.py
 
 clean:

@@ -50,9 +50,10 @@ INLIER, NFMR_RADIUS, ANCHOR_MAX, METRIC_POINTS = 0.04, 0.04, 0.1, 2000
 FPFH_VOXEL = 0.02
 
 
-def test_pairs(lo: float, hi: float, count: int) -> list[DeformPair]:
+def test_pairs(lo: float, hi: float, count: int, seeds: range = TEST_SEEDS) -> list[DeformPair]:
+    """``count`` pairs with overlap in [lo, hi), at most 2 per sequence, scanning ``seeds`` in order."""
     out: list[DeformPair] = []
-    for seed in TEST_SEEDS:
+    for seed in seeds:
         if len(out) >= count:
             break
         out += pairs_in_range(seed, lo, hi, min(2, count - len(out)), np.random.default_rng(seed))

@@ -9,6 +9,8 @@ import re
 import sys
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 NAMES = {"diffreg": "diffreg", "open3d_fpfh_ransac": "Open3D FPFH + RANSAC",
          "open3d_fpfh_ransac_icp": "Open3D FPFH + RANSAC + ICP"}
@@ -107,6 +109,37 @@ def load_table(res: dict) -> str:
     return "\n".join(rows)
 
 
+def nonrigid_table(res: dict) -> str:
+    names = {"4dmatch": "4DMatch-like (overlap >= 45 %)", "4dlomatch": "4DLoMatch-like (15-45 %)"}
+    rows = ["| split | method | IR | NFMR | EPE (m) | AccS | AccR | outliers | correspondences | time (s) |",
+            "|---|---|---|---|---|---|---|---|---|---|"]
+    for split, methods in res["splits"].items():
+        for m, v in methods.items():
+            rows.append(f"| {names.get(split, split)} ({v['pairs']}) | {m} | {v['ir'] * 100:.1f} % | "
+                        f"{v['nfmr'] * 100:.1f} % | {v['epe']:.3f} | {v['acc_s'] * 100:.1f} % | {v['acc_r'] * 100:.1f} % | "
+                        f"{v['outlier'] * 100:.1f} % | {v['num_correspondences']:.0f} | {v['median_time_s']:.2f} |")
+    kinds = sorted({e["kind"] for rows_ in res["per_pair"].values() for e in rows_})
+    methods = list(next(iter(res["splits"].values())))
+    rows += ["", "NFMR by shape family (both splits pooled; pairs in brackets):", "",
+             "| method | " + " | ".join(f"{k} ({sum(e['kind'] == k for r_ in res['per_pair'].values() for e in r_)})"
+                                      for k in kinds) + " |", "|---|" + "---|" * len(kinds)]
+    for m in methods:
+        vals = []
+        for k in kinds:
+            v = [e[m]["nfmr"] for r_ in res["per_pair"].values() for e in r_ if e["kind"] == k]
+            vals.append(f"{np.mean(v) * 100:.1f} %")
+        rows.append(f"| {m} | " + " | ".join(vals) + " |")
+    t = res.get("request_timing_50k")
+    if t:
+        rows += ["", f"`POST /register` with `mode=nonrigid`, {t['source_points']:,}-point source, "
+                 f"{t['target_points']:,}-point target, dense flow in the JSON answer ({t['response_mb']:.1f} MB): "
+                 f"median {t['median_s']:.2f} s, p90 {t['p90_s']:.2f} s over {t['runs']} runs, "
+                 f"{t['ort_threads']} ORT threads."]
+    m = res["meta"]
+    rows += ["", f"`{m['command']}` — model {m['model']} {m['version']}, {m['machine']}; {m['criteria']}."]
+    return "\n".join(rows)
+
+
 def reliability_table(res: dict) -> str:
     sys.path.insert(0, str(ROOT / "bench"))
     from reliability import markdown                                       # the bench's own table
@@ -124,7 +157,8 @@ def main() -> None:
     readme = ROOT / "README.md"
     text = readme.read_text()
     for key, fn in (("rigid", rigid_table), ("steps", steps_table), ("scaling", scaling_table),
-                    ("trust", trust_table), ("load", load_table), ("reliability", reliability_table)):
+                    ("trust", trust_table), ("load", load_table), ("reliability", reliability_table),
+                    ("nonrigid", nonrigid_table)):
         path = ROOT / "bench" / "results" / f"{key}.json"
         if path.exists():
             text = replace(text, key, fn(json.loads(path.read_text())))

@@ -65,19 +65,28 @@ def backbone_args(b: dict[str, torch.Tensor]) -> tuple[torch.Tensor, ...]:
 class TrainStep(nn.Module):
     """The whole training forward as one module, so DDP sees a single forward per step."""
 
-    def __init__(self, model: DiffReg, alpha_bar: np.ndarray, noise_scale: float, noise: str = "rigid") -> None:
+    def __init__(self, model: DiffReg, alpha_bar: np.ndarray, noise_scale: float, noise: str = "rigid",
+                 rollout: float = 0.0) -> None:
         super().__init__()
         self.model, self.alpha_bar, self.noise_scale, self.noise = model, alpha_bar, noise_scale, noise
+        self.rollout = rollout
 
     def forward(self, b: dict[str, torch.Tensor], t: int, g: torch.Generator) -> tuple[torch.Tensor, dict[str, float]]:
         m = self.model
         fs, fr = m.backbone(*backbone_args(b))
         gt = b["gt"]
-        x_t = q_sample(gt, t, self.alpha_bar, make_noise(self.noise, tuple(gt.shape), g, self.noise_scale))
+        scores = m.single_pass.scores(fs, fr)
+        single = sinkhorn_plan(scores, m.single_pass.bin_score, m.single_pass.iters)
+        # Exposure bias: at inference, x_t of every step after the first is noised from the model's own previous
+        # x0 estimate (a plan with outliers), never from E_0; trained on q(x_t | E_0) alone, g_theta learns that
+        # at small t the warp read off x_t is nearly exact and trusts it, so more DDIM steps made answers worse
+        # (bench/steps.py). With probability ``rollout`` the noised matrix is the model's own single-pass plan
+        # (detached) instead of E_0; the target stays E_0.
+        x_src = single.detach() if self.rollout and float(torch.rand(1, generator=g)) < self.rollout else gt
+        x_t = q_sample(x_src, t, self.alpha_bar, make_noise(self.noise, tuple(gt.shape), g, self.noise_scale))
         x0, _ = m.denoiser(x_t, torch.tensor([float(t)]), fs, fr, b["src_xyz"], b["ref_xyz"])
         l_diff = focal_loss(x0, gt)
-        scores = m.single_pass.scores(fs, fr)
-        l_single = focal_loss(sinkhorn_plan(scores, m.single_pass.bin_score, m.single_pass.iters), gt)
+        l_single = focal_loss(single, gt)
         l_nce = matching_nce(scores, b["matches"])
         return l_diff + l_single + 0.2 * l_nce, {"l_diff": l_diff.item(), "l_single": l_single.item(),
                                                  "l_nce": l_nce.item()}
@@ -177,6 +186,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--init", type=Path, default=None,
                     help="warm start: model weights from this checkpoint (fresh optimiser and LR schedule)")
     ap.add_argument("--warmup", type=int, default=300, help="linear LR warm-up steps")
+    ap.add_argument("--rollout", type=float, default=0.0,
+                    help="probability of noising the model's own single-pass plan instead of E_0 (see TrainStep)")
     ap.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: cores / world size)")
     ap.add_argument("--cache", type=Path, default=ROOT / "cache")
     ap.add_argument("--out", type=Path, default=ROOT / "models" / "checkpoints", help="final checkpoint folder")
@@ -241,7 +252,7 @@ def main(argv: list[str] | None = None) -> None:
         opt.load_state_dict(ck["optimizer"])
         start = int(ck["step"])
     ab = alpha_bar_schedule(cfg.diffusion.num_train_timesteps, cfg.diffusion.beta_schedule, cfg.diffusion.cosine_s)
-    step_mod: nn.Module = TrainStep(model, ab, cfg.matching.noise_scale, cfg.matching.noise)
+    step_mod: nn.Module = TrainStep(model, ab, cfg.matching.noise_scale, cfg.matching.noise, args.rollout)
     if world > 1:
         step_mod = nn.parallel.DistributedDataParallel(step_mod)
     warmup = args.warmup

@@ -36,13 +36,13 @@ def _expand(s: str, args: dict[str, str]) -> str:
     return re.sub(r"\$\{(\w+)\}|\$(\w+)", lambda m: args.get(m.group(1) or m.group(2), m.group(0)), s)
 
 
-def dockerfile_model() -> str:
-    """The artifacts folder the image bakes in, from the final stage's DIFFREG_MODEL_DIR (ARG defaults expanded)."""
+def dockerfile_model(env: str = "DIFFREG_MODEL_DIR") -> str:
+    """The artifacts folder the image bakes in, from the final stage's ``env`` (ARG defaults expanded)."""
     text = (ROOT / "docker" / "Dockerfile").read_text()
     final = text.split("\nFROM ")[-1]
     args = dict(re.findall(r"^ARG (\w+)=(\S+)$", final, re.M))
-    m = re.findall(r"DIFFREG_MODEL_DIR=(\S+)", final)
-    assert len(m) == 1, "the final stage sets DIFFREG_MODEL_DIR once"
+    m = re.findall(rf"\b{env}=(\S+)", final)
+    assert len(m) == 1, f"the final stage sets {env} once"
     model_dir = _expand(m[0], args)
     assert model_dir.startswith("/app/artifacts/"), model_dir
     return model_dir.removeprefix("/app/artifacts/")
@@ -122,16 +122,16 @@ def test_dockerfile_is_slim_nonroot_and_torch_free():
     text = (ROOT / "docker" / "Dockerfile").read_text()
     assert "USER diffreg" in text and "HEALTHCHECK" in text and ".[service]" in text
     assert "torch" not in text.replace("no torch", "")
-    model = dockerfile_model()
     final = text.split("\nFROM ")[-1]
     args = dict(re.findall(r"^ARG (\w+)=(\S+)$", final, re.M))
     copies = [_expand(line, args).split()[1:] for line in final.splitlines() if line.startswith("COPY ")]
-    assert [f"artifacts/{model}", f"./artifacts/{model}"] in copies, "the image copies the model DIFFREG_MODEL_DIR names"
     present = sorted(m.parent.name for m in (ROOT / "artifacts").glob("*/manifest.json"))
-    if not present:
-        pytest.skip("no artifacts yet")
-    assert (ROOT / "artifacts" / model / "manifest.json").exists(), \
-        f"docker/Dockerfile bakes in artifacts/{model}, which is not there; artifacts/ has {present}"
+    for env in ("DIFFREG_MODEL_DIR", "DIFFREG_NONRIGID_MODEL_DIR"):
+        model = dockerfile_model(env)
+        assert [f"artifacts/{model}", f"./artifacts/{model}"] in copies, f"the image copies the model {env} names"
+        if present:
+            assert (ROOT / "artifacts" / model / "manifest.json").exists(), \
+                f"docker/Dockerfile bakes in artifacts/{model}, which is not there; artifacts/ has {present}"
 
 
 def test_dockerignore_keeps_what_the_image_copies():

@@ -28,7 +28,7 @@ from service.pipeline.preprocess import CloudInputs, prepare_cloud
 from service.pipeline.sampler import sample
 
 F64 = NDArray[np.float64]
-FLOW_DEFAULTS = {"match_threshold": 0.1, "knn": 3, "max_anchor_distance": 0.1}
+FLOW_DEFAULTS = {"match_threshold": 0.1, "knn": 3, "max_anchor_distance": 0.1, "consistency": True}
 RIGID_ITERATIONS = 20000
 
 
@@ -50,6 +50,33 @@ def interpolate_flow(points: F64, anchors: F64, anchor_flow: F64, k: int, max_di
     flow = fallback.copy()
     flow[supported] = np.einsum("nk,nkd->nd", w[supported] / total[supported, None], anchor_flow[idx[supported]])
     return flow, supported
+
+
+def consistent(p: F64, q: F64, k: int = 8, radius: float = 0.25, tol: float = 0.03, rel: float = 0.15,
+               min_ratio: float = 0.5, rounds: int = 2) -> NDArray[np.bool_]:
+    """Which correspondences p_i -> q_i are locally consistent with their neighbours: (K, 3), (K, 3) -> (K,) bool.
+
+    A deformation that does not tear or stretch much keeps short distances: for a correct pair (a, b) of nearby
+    correspondences, | |p_a - p_b| - |q_a - q_b| | < tol + rel |p_a - p_b|. A correspondence is kept when at
+    least ``min_ratio`` of its (up to k) kept neighbours within ``radius`` in the source agree with it, and at
+    least 2 do; repeated ``rounds`` times so outliers stop voting. Wrong matches, which jump to unrelated
+    parts of the target, disagree with nearly all of their neighbours (our addition; the official code keeps
+    every mutual match above the threshold; GraphSCNet learns this test)."""
+    n = len(p)
+    keep = np.ones(n, dtype=bool)
+    if n < 3:
+        return keep
+    kk = min(k + 1, n)
+    d, nn = cKDTree(p).query(p, k=kk)
+    d, nn = d[:, 1:], nn[:, 1:]                                            # (K, k) without self
+    dq = np.linalg.norm(q[nn] - q[:, None, :], axis=2)
+    agree = np.abs(dq - d) < tol + rel * d                                 # (K, k)
+    near = d < radius
+    for _ in range(rounds):
+        voters = near & keep[nn]
+        good = (agree & voters).sum(1)
+        keep = keep & (good >= 2) & (good >= min_ratio * np.maximum(voters.sum(1), 1))
+    return keep
 
 
 @dataclass
@@ -128,6 +155,9 @@ class NonRigidPipeline:
             si, ri = corr[:, 0].astype(np.int64), corr[:, 1].astype(np.int64)
             p = src.points_c[si].astype(np.float64)
             q = ref.points_c[ri].astype(np.float64) + (c_ref - c_src)      # target anchors in source-centred frame
+            if self.flow_cfg["consistency"]:
+                ok = consistent(p, q)
+                corr, p, q = corr[ok], p[ok], q[ok]
             if len(corr) >= 3:
                 rr = ransac_rigid(p, q, corr[:, 2], float(self.config["pose"]["inlier_threshold"]), RIGID_ITERATIONS,
                                   np.random.default_rng([seed, 1]))

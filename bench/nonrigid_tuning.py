@@ -1,0 +1,61 @@
+"""Choose the non-rigid correspondence defaults on TRAINING-range pairs (never the held-out benchmark seeds).
+
+    python bench/nonrigid_tuning.py     # -> bench/results/nonrigid-tuning.json
+
+Sweeps ``match_threshold`` with and without the local-consistency filter at S = 1 on pairs from sequences
+90,000.. (training seed range, past the 600 sequences trained on) and reports IR / NFMR / AccR per setting.
+The exported default (``--set flow.match_threshold=...`` in ``make export-nonrigid``) is the best NFMR here.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from bench.nonrigid import correspondence_metrics, test_pairs  # noqa: E402
+from models.data.deforming import MATCH_SPLITS  # noqa: E402
+from service.pipeline.nonrigid import NonRigidPipeline  # noqa: E402
+from service.settings import DEFAULT_NONRIGID_MODEL_DIR  # noqa: E402
+
+TUNING_SEEDS = range(90_000, 91_000)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--model-dir", type=Path, default=DEFAULT_NONRIGID_MODEL_DIR)
+    ap.add_argument("--pairs-per-split", type=int, default=8)
+    ap.add_argument("--thresholds", type=float, nargs="+", default=[0.0, 0.05, 0.1])
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "nonrigid-tuning.json")
+    args = ap.parse_args()
+    pipe = NonRigidPipeline.load(args.model_dir, threads=args.threads)
+    pairs = {k: test_pairs(lo, hi, args.pairs_per_split, TUNING_SEEDS) for k, (lo, hi) in MATCH_SPLITS.items()}
+    rows = []
+    for consistency in (False, True):
+        pipe.flow_cfg["consistency"] = consistency
+        for thr in args.thresholds:
+            row: dict = {"consistency": consistency, "match_threshold": thr}
+            for split, ps in pairs.items():
+                ms = [correspondence_metrics(p, (r := pipe.register(p.src, p.ref, num_steps=1, match_threshold=thr))
+                                             .correspondences[:, :2].astype(int), r.flow.astype(np.float64)) for p in ps]
+                row[split] = {m: round(float(np.mean([x[m] for x in ms])), 4)
+                              for m in ("ir", "nfmr", "acc_r", "num_correspondences")}
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    best = max(rows, key=lambda r: r["4dmatch"]["nfmr"] + r["4dlomatch"]["nfmr"])
+    out = {"rows": rows, "best": best, "pairs_per_split": args.pairs_per_split, "seeds": "90000..",
+           "model": pipe.info()["model_name"] + " " + pipe.info()["version"],
+           "command": "python bench/nonrigid_tuning.py " + " ".join(sys.argv[1:])}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(out, indent=1) + "\n")
+    print("best", best)
+
+
+if __name__ == "__main__":
+    main()
