@@ -84,6 +84,7 @@ class FlowConfig:
     match_threshold: float = 0.1       # plan mass of a mutual-max entry to count as a correspondence
     knn: int = 3                       # anchors per point in the inverse-distance interpolation (official: 3)
     max_anchor_distance: float = 0.1   # m; farther anchors get no weight (official NFMR rule)
+    consistency: bool = True           # drop correspondences their neighbours disagree with (service.pipeline.nonrigid)
 
 
 @dataclass(frozen=True)
