@@ -5,8 +5,9 @@
 Held-out synthetic pairs (TEST_SEEDS, offset past the pairs bench/rigid.py uses), 20 % of them
 deliberately non-overlapping (two different scenes). For diffreg: AUROC of `confidence` for "this answer is
 correct" (RRE < 15 deg, RTE < 0.3 m), expected calibration error (10 bins) and the reliability diagram, the
-rate of `failed` on non-overlapping pairs and on correct answers. Reference in the same run: Open3D FPFH +
-RANSAC + ICP, with its `fitness` and (negated) `inlier_rmse` scored the same way for its own answers.
+rate of `failed` on non-overlapping pairs and on correct answers, and whether issue #9's targets are met
+(summary.targets). Reference in the same run: Open3D FPFH + RANSAC + ICP, with its `fitness` and (negated)
+`inlier_rmse` scored the same way for its own answers.
 """
 from __future__ import annotations
 
@@ -53,7 +54,8 @@ def main() -> None:
         r = pipe.register(p["src"], p["ref"], seed=0)
         row = {"name": p["name"], "overlapping": p["overlapping"], "overlap": round(p["overlap"], 4),
                "correct": is_correct(r.transformation, p["gt"]), "confidence": r.confidence, "status": r.status,
-               "estimated_overlap": r.estimated_overlap, "fitness": r.fitness, "ambiguity": r.ambiguity}
+               "estimated_overlap": r.estimated_overlap, "fitness": r.fitness, "ambiguity": r.ambiguity,
+               "trust_features": {k: round(v, 6) for k, v in r.trust_features.items()}}
         if o3d is not None:
             o = o3d(p)
             row["open3d"] = {"correct": is_correct(o["T"], p["gt"]), "fitness": o["fitness"],
@@ -79,6 +81,7 @@ def main() -> None:
         yo = [r["open3d"]["correct"] for r in rows]
         summary["open3d"] = {"correct": sum(yo), "auroc_fitness": auroc([r["open3d"]["fitness"] for r in rows], yo),
                              "auroc_neg_inlier_rmse": auroc([-r["open3d"]["inlier_rmse"] for r in rows], yo)}
+    summary["targets"] = targets(summary)
     res = {"summary": summary, "rows": rows,
            "meta": {"model": pipe.manifest.model_name, "version": pipe.manifest.version,
                     "calibration": pipe.calibration.meta, "machine": f"{platform.machine()}",
@@ -88,6 +91,18 @@ def main() -> None:
     plot(res, args.out.with_suffix(".png"))
     print(json.dumps({k: v for k, v in summary.items() if k != "reliability"}, indent=1))
     print(f"wrote {args.out}")
+
+
+def targets(s: dict[str, Any]) -> dict[str, bool | None]:
+    """Issue #9's acceptance criteria, each True / False (None where this run cannot tell, e.g. --no-open3d)."""
+    o3d = s.get("open3d")
+    fn, fc = s["failed_rate_non_overlapping"], s["failed_rate_correct"]
+    return {"auroc_confidence >= 0.95": s["auroc_confidence"] >= 0.95,
+            "auroc_confidence > open3d auroc_fitness":
+                None if o3d is None else s["auroc_confidence"] > o3d["auroc_fitness"],
+            "failed_rate_non_overlapping >= 0.90": None if fn is None else fn >= 0.90,
+            "failed_rate_correct <= 0.05": None if fc is None else fc <= 0.05,
+            "ece_10_bins <= 0.05": s["ece_10_bins"] <= 0.05}
 
 
 def plot(res: dict[str, Any], path: Path) -> None:

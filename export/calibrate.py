@@ -24,21 +24,24 @@ sys.path.insert(0, str(ROOT))
 from models.data.synthetic import TRAIN_SEEDS  # noqa: E402
 from models.data.trust_pairs import is_correct, trust_pairs  # noqa: E402
 from service.pipeline import RegistrationPipeline  # noqa: E402
+from service.pipeline.manifest import ModelManifest  # noqa: E402
 from service.pipeline.trust import Calibration, auroc, reliability  # noqa: E402
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--model-dir", type=Path, required=True)
-    ap.add_argument("--pairs", type=int, default=200)
+    ap.add_argument("--pairs", type=int, default=600)
     ap.add_argument("--non-overlap", type=float, default=0.2)
     ap.add_argument("--first-seed", type=int, default=50_000, help="first training-range scene seed used")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--l2", type=float, default=1e-2, help="L2 penalty of the logistic regression")
+    ap.add_argument("--folds", type=int, default=5, help="folds (by scene) for Platt scaling and the thresholds")
     args = ap.parse_args()
     from tqdm import tqdm
     assert args.first_seed in TRAIN_SEEDS
-    pipe = RegistrationPipeline.load(args.model_dir, threads=args.threads)
-    pipe.calibration = None                                   # fit from the raw features
+    # fit from the raw features: no calibration loaded (an old one may not even have today's features)
+    pipe = RegistrationPipeline(ModelManifest.load(args.model_dir), args.threads, None)
     rng = np.random.default_rng(7)
     pairs = trust_pairs(range(args.first_seed, TRAIN_SEEDS.stop), args.pairs, args.non_overlap, rng)
     rows, labels = [], []
@@ -51,7 +54,8 @@ def main() -> None:
             "correct": int(sum(labels)), "first_scene_seed": args.first_seed,
             "seed_range": "training (models.data.synthetic.TRAIN_SEEDS)", "model_version": pipe.manifest.version,
             "command": "python export/calibrate.py " + " ".join(sys.argv[1:]), "fit_seconds": round(time.time() - t0)}
-    cal = Calibration.fit(rows, labels, meta)
+    groups = [p["name"].split("-vs-")[0] for p in pairs]        # a non-overlapping pair goes with its first scene
+    cal = Calibration.fit(rows, labels, meta, groups=groups, folds=args.folds, l2=args.l2)
     conf = [cal.confidence(r) for r in rows]
     ece, _ = reliability(conf, labels)
     cal.meta["in_sample"] = {"auroc": auroc(conf, labels), "ece": ece}

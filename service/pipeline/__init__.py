@@ -247,8 +247,8 @@ class RegistrationPipeline:
             src_idx = _input_index(src, corr[:, 0], src_tree)
             ref_idx = _input_index(ref, corr[:, 1], ref_tree)
             top = chains[0]
-            feats = trust_features(fitness, rmse, vs, top.score, support(chains), k_hyp, ambiguity(chains),
-                                   top.inlier_ratio, top.num_inliers, top.matched_mass)
+            feats = trust_features(transform_c, src_f, ref_f, src_tree, ref_tree, vs, fitness, score_pts,
+                                   top.correspondences, top.inlier_mask, src.points_c, support(chains), k_hyp)
             conf = self.calibration.confidence(feats) if self.calibration else None
         eye = np.eye(3)
         uncentre = lambda t: make_transform(eye, c_ref) @ t @ make_transform(eye, -c_src)  # noqa: E731

@@ -1,14 +1,29 @@
 """Is the answer right? Features the model knows, a logistic calibration fit on training pairs, a status.
 
-    features (per request):  fitness after ICP, fitness of the best coarse hypothesis, share of the K
-        hypotheses that agree with it, ambiguity, its RANSAC inlier ratio and log inlier count, the Sinkhorn
-        mass outside the dustbin, ICP inlier RMSE relative to the voxel size
-    confidence = sigmoid(w . standardised(features) + b)      (fit by export/calibrate.py; calibration.json)
+    features (per request, see trust_features):
+        fitness            share of source points with a target point within 2 voxels (after ICP)
+        sharpness          fitness at 2 voxels / fitness at 8 voxels: of the source points *near* the target,
+                           the share that lie *on* it (a right pose puts surfaces on surfaces, a wrong one
+                           leaves them a few cm apart)
+        support            share of the K hypotheses that agree with the best one
+        log_inliers        log(1 + RANSAC inliers of the best chain)
+        log_mutual_inliers log(1 + those inliers that are mutual maxima of the chain's matching matrix)
+        inlier_extent      thinnest extent of the inliers (sqrt of the smallest eigenvalue of the covariance of
+                           their source superpoints, m): ~0 when only one plane (a floor, a wall) is matched,
+                           which any two rooms can do
+        free_space         of the points of one cloud that fall inside the other's convex hull (shrunk by 5 cm),
+                           the share farther than 4 voxels from it, the worse of the two directions: surfaces
+                           crossing the other scan's interior, where that scan saw empty space
+        free_space_share   the same count over all the points (not only those inside)
+    logit      = w . standardised(features) + b                    (L2-regularised logistic regression)
+    confidence = sigmoid(a * logit + c)                            (Platt scaling fit on out-of-fold logits)
     status     = "ok" if confidence >= thresholds.ok, "failed" if < thresholds.failed, else "uncertain"
 
-"correct" means RRE < 15 deg and RTE < 0.3 m (the benchmark criterion). The calibration is fit on pairs
-from the training seed range only (never the held-out test seeds); bench/trust.py measures it on held-out
-pairs. Pure NumPy; no I/O except Calibration.load / save.
+"correct" means RRE < 15 deg and RTE < 0.3 m (the benchmark criterion). The calibration is fit by
+export/calibrate.py on pairs from the training seed range only (never the held-out test seeds); the Platt
+step and both thresholds are chosen on out-of-fold (scene-grouped cross-validated) confidences, so they see
+what the calibration does on pairs it was not fit on. bench/trust.py measures it on held-out pairs. Pure
+NumPy / SciPy; no I/O except Calibration.load / save.
 """
 from __future__ import annotations
 
@@ -19,18 +34,92 @@ from typing import Any, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.spatial import ConvexHull, QhullError, cKDTree
 
-FEATURES = ("fitness", "best_score", "support", "ambiguity", "inlier_ratio", "log_inliers", "matched_mass",
-            "rmse_rel")
+F64 = NDArray[np.float64]
+FEATURES = ("fitness", "sharpness", "support", "log_inliers", "log_mutual_inliers", "inlier_extent", "free_space",
+            "free_space_share")
+FREE_SPACE_POINTS = 4000       # points of each cloud tested against the other's hull
+HULL_POINTS = 2000             # points the hull is built from
+HULL_MARGIN = 0.05             # m: the hull is shrunk by this much (a point on the other's boundary is not inside)
+FREE_SPACE_VOXELS = 4.0        # farther than this many voxels from the other cloud = in its free space
+SHARPNESS_VOXELS = 8.0
 
 
-def trust_features(fitness: float, inlier_rmse: float, voxel: float, best_score: float, support: int,
-                   num_hypotheses: int, ambiguity: float, inlier_ratio: float, num_inliers: int,
-                   matched_mass: float) -> dict[str, float]:
-    return {"fitness": float(fitness), "best_score": float(best_score),
-            "support": float(support) / max(1, num_hypotheses), "ambiguity": float(ambiguity),
-            "inlier_ratio": float(inlier_ratio), "log_inliers": float(np.log1p(num_inliers)),
-            "matched_mass": float(matched_mass), "rmse_rel": float(inlier_rmse) / max(voxel, 1e-9)}
+def _apply(transform: F64, points: NDArray[np.floating]) -> F64:
+    return points.astype(np.float64) @ transform[:3, :3].T + transform[:3, 3]
+
+
+def mutual_mask(correspondences: F64) -> NDArray[np.bool_]:
+    """Which correspondences (K, 3) [src, ref, conf] are mutual maxima of the plan they were read from.
+
+    extract_correspondences keeps the union of row and column maxima above a threshold, so the row maximum of
+    any source superpoint that has a correspondence is among them (likewise for columns): an entry is its row's
+    maximum iff no kept entry of that row is larger, and mutual iff it is also its column's maximum."""
+    if len(correspondences) == 0:
+        return np.zeros(0, dtype=bool)
+    r, c = correspondences[:, 0].astype(np.int64), correspondences[:, 1].astype(np.int64)
+    w = correspondences[:, 2]
+    row_max = np.full(r.max() + 1, -np.inf)
+    col_max = np.full(c.max() + 1, -np.inf)
+    np.maximum.at(row_max, r, w)
+    np.maximum.at(col_max, c, w)
+    return (w >= row_max[r]) & (w >= col_max[c])
+
+
+def inlier_extent(points: F64) -> float:
+    """(n, 3) -> sqrt of the smallest eigenvalue of their covariance (m); 0 with fewer than 4 points."""
+    if len(points) < 4:
+        return 0.0
+    return float(np.sqrt(max(np.linalg.eigvalsh(np.cov(points.T))[0], 0.0)))
+
+
+def free_space(points: F64, other: F64, other_tree: cKDTree, far: float, margin: float = HULL_MARGIN
+               ) -> tuple[float, float]:
+    """points (already in other's frame) vs the cloud ``other``: (share of the points inside other's hull
+    shrunk by ``margin`` that are farther than ``far`` from other, the same count / all points).
+    (0, 0) when the hull is degenerate (a planar or tiny cloud): no evidence either way."""
+    if len(points) == 0 or len(other) < 4:
+        return 0.0, 0.0
+    try:
+        eq = ConvexHull(other[::max(1, len(other) // HULL_POINTS)]).equations
+    except (QhullError, ValueError):
+        return 0.0, 0.0
+    inside = (points @ eq[:, :3].T + eq[:, 3]).max(1) < -margin
+    if not inside.any():
+        return 0.0, 0.0
+    d, _ = other_tree.query(points[inside], k=1, distance_upper_bound=far)
+    n_far = int((~np.isfinite(d)).sum())
+    return n_far / int(inside.sum()), n_far / len(points)
+
+
+def trust_features(transform: F64, src_points: F64, ref_points: F64, src_tree: cKDTree, ref_tree: cKDTree,
+                   voxel: float, fitness: float, score_points: F64, correspondences: F64,
+                   inlier_mask: NDArray[np.bool_], src_superpoints: NDArray[np.floating], support: int,
+                   num_hypotheses: int) -> dict[str, float]:
+    """The features of one answer (see the module doc), all in the re-centred frames.
+
+    transform (4, 4): the answer, source -> target; src_points / ref_points: the fine clouds (with their
+    trees); voxel: the fitness grid; fitness: of the answer at 2 voxels; score_points: the fine source subset
+    the hypotheses are scored on; correspondences (K, 3) / inlier_mask (K,): of the best chain, with
+    src_superpoints (N, 3) that its source indices point into; support: hypotheses agreeing with the best of
+    num_hypotheses."""
+    vs = max(float(voxel), 1e-9)
+    d, _ = ref_tree.query(_apply(transform, score_points), k=1, distance_upper_bound=SHARPNESS_VOXELS * vs)
+    near, on = int(np.isfinite(d).sum()), int((d < 2.0 * vs).sum())
+    mask = np.asarray(inlier_mask, bool)
+    corr = np.asarray(correspondences, np.float64).reshape(-1, 3)
+    mutual = mutual_mask(corr)
+    inl_pts = np.asarray(src_superpoints, np.float64)[corr[mask, 0].astype(np.int64)]
+    a = _apply(transform, src_points[::max(1, len(src_points) // FREE_SPACE_POINTS)])
+    b = _apply(np.linalg.inv(transform), ref_points[::max(1, len(ref_points) // FREE_SPACE_POINTS)])
+    fs_a = free_space(a, ref_points, ref_tree, FREE_SPACE_VOXELS * vs)
+    fs_b = free_space(b, src_points, src_tree, FREE_SPACE_VOXELS * vs)
+    return {"fitness": float(fitness), "sharpness": on / near if near else 0.0,
+            "support": float(support) / max(1, num_hypotheses),
+            "log_inliers": float(np.log1p(mask.sum())), "log_mutual_inliers": float(np.log1p((mask & mutual).sum())),
+            "inlier_extent": inlier_extent(inl_pts),
+            "free_space": max(fs_a[0], fs_b[0]), "free_space_share": max(fs_a[1], fs_b[1])}
 
 
 def _sigmoid(z: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -56,6 +145,51 @@ def fit_logistic(x: NDArray[np.float64], y: NDArray[np.float64], l2: float = 1e-
     return w[:-1], float(w[-1])
 
 
+def _fit_standardised(x: F64, y: F64, l2: float) -> tuple[F64, F64, F64, float]:
+    mu, sd = x.mean(0), x.std(0) + 1e-9
+    w, b = fit_logistic((x - mu) / sd, y, l2)
+    return mu, sd, w, b
+
+
+def out_of_fold_logits(x: F64, y: F64, groups: Sequence[Any], folds: int = 5, l2: float = 1e-2, seed: int = 0) -> F64:
+    """Logit of every row from a logistic fit on the other folds; rows of one group (a scene) share a fold."""
+    keys = sorted(set(groups), key=str)
+    order = np.random.default_rng(seed).permutation(len(keys))
+    fold_of = {keys[i]: r % folds for r, i in enumerate(order)}
+    fold = np.array([fold_of[g] for g in groups])
+    z = np.zeros(len(y))
+    for k in range(folds):
+        test = fold == k
+        if not test.any():
+            continue
+        if len(np.unique(y[~test])) < 2:                                   # a fold with one class left: no fit
+            z[test] = 0.0
+            continue
+        mu, sd, w, b = _fit_standardised(x[~test], y[~test], l2)
+        z[test] = (x[test] - mu) / sd @ w + b
+    return z
+
+
+def choose_thresholds(conf: F64, y: NDArray[np.bool_], max_failed_correct: float = 0.03, ok_precision: float = 0.95
+                      ) -> dict[str, float]:
+    """failed: the highest value that marks at most ``max_failed_correct`` of the correct results failed;
+    ok: the lowest value at and above which at least ``ok_precision`` of the results are correct (1.0 if there
+    is none; never below failed)."""
+    c_ok = np.sort(conf[y])
+    t_fail = float(c_ok[int(np.floor(max_failed_correct * len(c_ok)))]) if len(c_ok) else 0.5
+    order = np.argsort(-conf, kind="stable")
+    c_sorted, precision = conf[order], np.cumsum(y[order]) / np.arange(1, len(conf) + 1)
+    last = np.r_[c_sorted[1:] != c_sorted[:-1], True]                     # the last row of each run of ties
+    good = np.flatnonzero(last & (precision >= ok_precision))
+    t_ok = float(c_sorted[good[-1]]) if len(good) else 1.0
+    return {"failed": _floor6(t_fail), "ok": _floor6(max(t_ok, t_fail))}
+
+
+def _floor6(t: float) -> float:
+    """Rounded down to 6 decimals, so the row a threshold was read off stays on its side (not failed / ok)."""
+    return float(np.floor(t * 1e6) / 1e6)
+
+
 @dataclass
 class Calibration:
     features: list[str]
@@ -65,10 +199,15 @@ class Calibration:
     bias: float
     thresholds: dict[str, float]                 # {"failed": t_f, "ok": t_ok}
     meta: dict[str, Any] = field(default_factory=dict)
+    platt: list[float] = field(default_factory=lambda: [1.0, 0.0])   # [a, c]: confidence = sigmoid(a * logit + c)
+
+    def logit(self, feats: dict[str, float]) -> float:
+        x = (np.array([feats[k] for k in self.features]) - np.array(self.mean)) / np.array(self.std)
+        return float(x @ np.array(self.weights) + self.bias)
 
     def confidence(self, feats: dict[str, float]) -> float:
-        x = (np.array([feats[k] for k in self.features]) - np.array(self.mean)) / np.array(self.std)
-        return float(_sigmoid(np.array([x @ np.array(self.weights) + self.bias]))[0])
+        a, c = self.platt
+        return float(_sigmoid(np.array([a * self.logit(feats) + c]))[0])
 
     def status(self, confidence: float) -> str:
         if confidence >= self.thresholds["ok"]:
@@ -77,27 +216,28 @@ class Calibration:
 
     @classmethod
     def fit(cls, rows: Sequence[dict[str, float]], correct: Sequence[bool], meta: dict[str, Any],
+            groups: Sequence[Any] | None = None, folds: int = 5, l2: float = 1e-2,
             max_failed_correct: float = 0.03, ok_precision: float = 0.95) -> "Calibration":
-        """Fit on training pairs. thresholds.failed: the highest value that marks at most
-        ``max_failed_correct`` of the correct results failed; thresholds.ok: the lowest value above which
-        at least ``ok_precision`` of the results are correct (never below thresholds.failed)."""
+        """Fit on training pairs: the logistic regression on all rows; Platt scaling (a, c) on the out-of-fold
+        logits (``folds`` folds, rows of one of ``groups``, e.g. a scene, kept together; default: every row its
+        own group), and the thresholds (choose_thresholds) on the out-of-fold confidences, so that neither
+        is tuned on the in-sample fit, which is more confident than it will be on new pairs.
+        ``meta["cross_validated"]`` records the out-of-fold AUROC, ECE and failed rates."""
         x = np.array([[r[k] for k in FEATURES] for r in rows], dtype=np.float64)
         y = np.asarray(correct, dtype=np.float64)
-        mu, sd = x.mean(0), x.std(0) + 1e-9
-        w, b = fit_logistic((x - mu) / sd, y)
-        cal = cls(list(FEATURES), mu.tolist(), sd.tolist(), w.tolist(), b, {"failed": 0.0, "ok": 1.0}, meta)
-        conf = np.array([cal.confidence(r) for r in rows])
-        c_ok = np.sort(conf[y == 1])
-        t_fail = float(c_ok[int(np.floor(max_failed_correct * len(c_ok)))]) if len(c_ok) else 0.5
-        t_ok = 1.0
-        for t in np.sort(np.unique(conf))[::-1]:
-            sel = conf >= t
-            if y[sel].mean() >= ok_precision:
-                t_ok = float(t)
-            else:
-                break
-        cal.thresholds = {"failed": round(t_fail, 6), "ok": round(max(t_ok, t_fail), 6)}
-        return cal
+        groups = list(range(len(rows))) if groups is None else list(groups)
+        mu, sd, w, b = _fit_standardised(x, y, l2)
+        z = out_of_fold_logits(x, y, groups, folds, l2)
+        pa, pc = fit_logistic(z[:, None], y, l2=0.0)
+        conf = _sigmoid(pa[0] * z + pc)
+        yb = y.astype(bool)
+        th = choose_thresholds(conf, yb, max_failed_correct, ok_precision)
+        ece, _ = reliability(conf, yb)
+        meta = {**meta, "l2": l2, "folds": folds, "cross_validated": {
+            "auroc": auroc(conf, yb), "ece": ece,
+            "failed_rate_correct": float(np.mean(conf[yb] < th["failed"])) if yb.any() else None,
+            "failed_rate_wrong": float(np.mean(conf[~yb] < th["failed"])) if (~yb).any() else None}}
+        return cls(list(FEATURES), mu.tolist(), sd.tolist(), w.tolist(), b, th, meta, [float(pa[0]), float(pc)])
 
     def save(self, path: Path) -> None:
         path.write_text(json.dumps(asdict(self), indent=1) + "\n")
