@@ -23,6 +23,7 @@ from service.execution import Executor
 from service.jobs import JobStore
 from service.metrics import Metrics
 from service.pipeline import RegistrationPipeline
+from service.pipeline.image_to_cloud import ImageToCloudPipeline
 from service.pipeline.nonrigid import NonRigidPipeline
 from service.routes import router
 from service.security import install_security
@@ -80,12 +81,20 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                      f"{app.state.nonrigid.manifest.version} loaded from {nr_dir}")
         else:
             log.info(f"mode nonrigid disabled: no manifest.json in {nr_dir}")
+        # RGB-D requests reuse the rigid pipeline; RGB-only ones need the i2c model (raises on mismatch)
+        i2c = app.state.image_to_cloud = ImageToCloudPipeline.load(app.state.pipeline, settings.i2c_model_dir,
+                                                                   settings.ort_threads)
+        if i2c.i2c is not None:
+            log.info(f"mode image_to_cloud: RGB-D and RGB only, model {i2c.i2c.manifest.model_name} "
+                     f"{i2c.i2c.manifest.version} loaded from {settings.i2c_model_dir}")
+        else:
+            log.info(f"mode image_to_cloud: RGB-D only (no manifest.json in {settings.i2c_model_dir})")
         yield
         # uvicorn has stopped accepting and drained in-flight requests (timeout_graceful_shutdown); async jobs
         # that are still queued or running are cancelled at their next step, then the workers are joined
         app.state.jobs.cancel_all()
         app.state.executor.shutdown()
-        app.state.pipeline = app.state.nonrigid = None
+        app.state.pipeline = app.state.nonrigid = app.state.image_to_cloud = None
 
     app = FastAPI(title="diffreg", version=__version__, lifespan=lifespan,
                   description="Point cloud registration by diffusion in doubly stochastic matrix space (Diff-Reg), "
@@ -93,6 +102,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
     app.state.pipeline = None
     app.state.nonrigid = None
+    app.state.image_to_cloud = None
     app.state.metrics = metrics = Metrics()
     app.state.executor = Executor(settings.max_concurrency, settings.max_queue, settings.queue_timeout_s,
                                   on_change=metrics.executor_changed)

@@ -6,6 +6,7 @@ import asyncio
 import json
 import logging
 import time
+from dataclasses import dataclass, field
 from typing import Any, Callable
 
 import numpy as np
@@ -21,10 +22,12 @@ from service.execution import Busy, Cancelled, CancelToken, Executor
 from service.jobs import JobStore
 from service.metrics import Metrics
 from service.pipeline import Prior, RegistrationPipeline, RegistrationResult
+from service.pipeline.image_to_cloud import ImageToCloudPipeline, ImageToCloudResult
+from service.pipeline.images import Intrinsics, check_depth, check_intrinsics, decode_depth, decode_image
 from service.pipeline.nonrigid import NonRigidPipeline, NonRigidResult
 from service.pipeline.parse import apply_units, check_geometry, parse_cloud, parse_points_json, scale_warning
-from service.schemas import (NonRigidResponse, Problem, RegisterJSON, RegisterOptions, RegisterResponse,
-                             nonrigid_response, register_response)
+from service.schemas import (ImageToCloudResponse, NonRigidResponse, Problem, RegisterJSON, RegisterOptions,
+                             RegisterResponse, image_to_cloud_response, nonrigid_response, register_response)
 from service.settings import Settings
 
 log = logging.getLogger("diffreg")
@@ -47,6 +50,14 @@ def _nonrigid(request: Request) -> NonRigidPipeline:
     return p
 
 
+def _image_to_cloud(request: Request) -> ImageToCloudPipeline:
+    _pipeline(request)                                 # not ready yet: 503 as for the rigid mode
+    p = getattr(request.app.state, "image_to_cloud", None)
+    if p is None:
+        raise Busy("the model is not loaded yet")
+    return p
+
+
 @router.get("/healthz", summary="Liveness: the process answers")
 def healthz() -> dict[str, str]:
     return {"status": "ok"}
@@ -58,14 +69,21 @@ def readyz(request: Request) -> dict[str, Any]:
     p = _pipeline(request)
     nr = getattr(request.app.state, "nonrigid", None)
     modes = {"rigid": _model_ref(p), **({"nonrigid": _model_ref(nr)} if nr is not None else {})}
-    return {"status": "ready", "model": _model_ref(p), "modes": modes}
+    i2c = getattr(request.app.state, "image_to_cloud", None)
+    return {"status": "ready", "model": _model_ref(p), "modes": modes,
+            **({"image_to_cloud": i2c.info()} if i2c is not None else {})}
 
 
 @router.get("/models", summary="Manifest metadata of the loaded model(s)")
 def models(request: Request) -> dict[str, Any]:
     nr = getattr(request.app.state, "nonrigid", None)
-    return {"models": [{"mode": "rigid", **_pipeline(request).info()},
-                       *([{"mode": "nonrigid", **nr.info()}] if nr is not None else [])]}
+    i2c = getattr(request.app.state, "image_to_cloud", None)
+    out: dict[str, Any] = {"models": [{"mode": "rigid", **_pipeline(request).info()},
+                                      *([{"mode": "nonrigid", **nr.info()}] if nr is not None else [])]}
+    if i2c is not None:   # RGB-D runs on the rigid model above; RGB only on its own model, when there is one
+        out["image_to_cloud"] = {"rgbd": {"model": _model_ref(i2c.rigid), "mode": "rigid"},
+                                 "rgb": None if i2c.i2c is None else {"mode": "image_to_cloud", **i2c.i2c.info()}}
+    return out
 
 
 async def _read_body(request: Request, limit: int) -> bytes:
@@ -103,6 +121,10 @@ def _parse_json(body: bytes, settings: Settings, limits: dict[str, int]
         raise BadInput(f"request body is not valid JSON: {e}") from None
     if not isinstance(raw, dict):
         raise BadInput("JSON body must be an object with 'source' and 'target'")
+    if raw.get("mode") == "image_to_cloud":
+        raise BadInput("mode=image_to_cloud takes multipart/form-data: files image (PNG / JPEG), cloud and optional "
+                       "depth (16-bit PNG), and a form field intrinsics; a JSON body cannot carry images",
+                       field="mode")
     for name in _FORM_FILES:   # check sizes before pydantic builds millions of floats
         v = raw.get(name)
         if isinstance(v, list) and len(v) > settings.max_points:
@@ -116,7 +138,60 @@ def _parse_json(body: bytes, settings: Settings, limits: dict[str, int]
     return src, ref, RegisterOptions(**req.model_dump(exclude={"source", "target"}))
 
 
-async def _parse_request(request: Request, settings: Settings) -> tuple[np.ndarray, np.ndarray, RegisterOptions]:
+@dataclass
+class ImageToCloudInputs:
+    """A parsed mode=image_to_cloud request (cloud in the request's units)."""
+
+    image: np.ndarray                   # (H, W, 3) uint8
+    depth: np.ndarray | None            # (H, W) uint16, registered to the image
+    cloud: np.ndarray                   # (n, 3) float64
+    intrinsics: Intrinsics
+    opts: RegisterOptions
+    warnings: list[str] = field(default_factory=list)
+
+
+_I2C_FILES = ("image", "cloud", "depth")
+
+
+def _decode_i2c(image: bytes, depth: bytes | None, cloud: bytes, cloud_name: str | None, opts: RegisterOptions,
+                settings: Settings, limits: dict[str, int]) -> ImageToCloudInputs:
+    """Decode and cross-check the uploads of an image-to-cloud request (worker thread: decoding takes a while)."""
+    img, notes = decode_image(image, field="image", max_pixels=settings.max_image_pixels)
+    h, w = img.shape[:2]
+    k = check_intrinsics(opts.intrinsics, w, h)
+    dep = None
+    if depth is not None:
+        dep = decode_depth(depth, field="depth", max_pixels=settings.max_image_pixels)
+        check_depth(dep, img.shape, settings.min_points)
+    pts = parse_cloud(cloud, cloud_name, field="cloud", **limits)
+    return ImageToCloudInputs(img, dep, pts, k, opts, notes)
+
+
+async def _parse_i2c_form(files: dict[str, UploadFile], fields: dict[str, Any], settings: Settings,
+                          limits: dict[str, int]) -> ImageToCloudInputs:
+    for name in ("image", "cloud"):
+        if name not in files:
+            if name in fields:
+                raise BadInput(f"{name!r} must be an uploaded file (curl -F {name}=@file)", field=name)
+            raise BadInput(f"mode=image_to_cloud: missing file field {name!r}; send -F image=@rgb.png "
+                           "-F cloud=@cloud.ply [-F depth=@depth.png] -F intrinsics='{\"fx\": ..}'", field=name)
+    if "depth" in fields:
+        raise BadInput("'depth' must be an uploaded file (curl -F depth=@depth.png)", field="depth")
+    extra = set(files) - set(_I2C_FILES)
+    if extra:
+        raise BadInput(f"unknown file field(s) {sorted(extra)} for mode=image_to_cloud; expected image, cloud and "
+                       "optional depth", field="mode")
+    try:
+        opts = RegisterOptions.model_validate({k: _form_value(k, v) for k, v in fields.items()})
+    except ValidationError as e:
+        raise BadInput(_validation_detail(e)) from None
+    data = {name: await files[name].read() for name in files}
+    return await run_in_threadpool(_decode_i2c, data["image"], data.get("depth"), data["cloud"],
+                                   files["cloud"].filename, opts, settings, limits)
+
+
+async def _parse_request(request: Request, settings: Settings
+                         ) -> tuple[np.ndarray, np.ndarray, RegisterOptions] | ImageToCloudInputs:
     body = await _read_body(request, int(settings.max_upload_mb * 1024 * 1024))
     ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
     limits = {"max_points": settings.max_points, "min_points": settings.min_points}
@@ -136,6 +211,11 @@ async def _parse_request(request: Request, settings: Settings) -> tuple[np.ndarr
                 files[key] = value
             else:
                 fields[key] = value
+        if fields.get("mode") == "image_to_cloud":
+            return await _parse_i2c_form(files, fields, settings, limits)
+        if "source" not in files and "target" not in files and {"image", "cloud"} & set(files):
+            raise BadInput("files image / cloud / depth are for mode=image_to_cloud: add -F mode=image_to_cloud",
+                           field="mode")
         for name in _FORM_FILES:
             if name not in files:
                 if name in fields:
@@ -160,9 +240,15 @@ _JSON_FIELDS = ("init", "gravity")
 
 
 def _form_value(key: str, value: str) -> Any:
-    """Form fields are strings; init and gravity are JSON arrays inside them."""
+    """Form fields are strings; init and gravity are JSON arrays inside them, intrinsics a JSON object."""
     if value == "":
         return None
+    if key == "intrinsics":
+        try:
+            return json.loads(value)
+        except ValueError:
+            raise BadInput(f"intrinsics: not a JSON object {{\"fx\": .., \"fy\": .., \"cx\": .., \"cy\": ..}}: "
+                           f"{value[:80]!r}", field="intrinsics") from None
     if key in _JSON_FIELDS:
         try:
             return json.loads(value)
@@ -188,15 +274,56 @@ or an **application/json** body `{"source": [[x, y, z], ...], "target": [...], .
 
 The answer's `transformation` maps source points into the target frame (p_target = R p_source + t).
 With `mode=nonrigid` the answer also carries `flow` (one vector per source point) and the correspondences it
-was interpolated from; `transformation` is then the best-fit rigid part."""
+was interpolated from; `transformation` is then the best-fit rigid part.
+
+With `mode=image_to_cloud` send files `image` (PNG / JPEG RGB), `cloud` (any cloud format above) and, optional,
+`depth` (16-bit PNG registered to the image), with form fields `intrinsics` (JSON `{"fx", "fy", "cx", "cy"}`,
+pixels) and `depth_scale` (default 1000: millimetres). The answer's `transformation` is then the camera pose
+T_cloud_to_camera (p_cam = R p_cloud + t), with 2-D/3-D correspondences and reprojection errors. Without
+`depth` the server needs its RGB-only image-to-cloud model (422 otherwise)."""
 
 
 _REGISTER_RESPONSES: dict[int | str, dict[str, Any]] = {
     413: {"model": Problem}, 422: {"model": Problem}, 429: {"model": Problem, "description": "queue full (Retry-After)"},
     503: {"model": Problem, "description": "no worker free in time, or not ready (Retry-After)"},
     504: {"model": Problem, "description": "deadline (timeout_ms) passed; the work was stopped"}}
+def _inline_defs(schema: dict[str, Any]) -> dict[str, Any]:
+    """A pydantic JSON schema with its ``$defs`` (nested models: intrinsics) inlined, so the request-body schema
+    is self-contained inside the OpenAPI document."""
+    defs = schema.pop("$defs", {})
+
+    def walk(node: Any) -> Any:
+        if isinstance(node, dict):
+            ref = node.get("$ref", "")
+            if ref.startswith("#/$defs/"):
+                return walk(dict(defs[ref.split("/")[-1]]))
+            return {k: walk(v) for k, v in node.items()}
+        if isinstance(node, list):
+            return [walk(v) for v in node]
+        return node
+    return walk(schema)
+
+
+_I2C_FORM = {"type": "object", "title": "image to cloud (mode=image_to_cloud)",
+              "required": ["mode", "image", "cloud", "intrinsics"], "properties": {
+                  "mode": {"type": "string", "enum": ["image_to_cloud"]},
+                  "image": {"type": "string", "format": "binary", "description": "PNG or JPEG, 8-bit RGB"},
+                  "cloud": {"type": "string", "format": "binary", "description": "the point cloud (any format "
+                            "of source / target), metres unless units says otherwise"},
+                  "depth": {"type": "string", "format": "binary", "description": "optional single-channel 16-bit "
+                            "PNG registered to the image (same size and intrinsics); 0 = invalid"},
+                  "intrinsics": {"type": "string", "description": "JSON {\"fx\": .., \"fy\": .., \"cx\": .., "
+                                 "\"cy\": ..}, pixels of the uploaded image"},
+                  "depth_scale": {"type": "number", "exclusiveMinimum": 0, "description": "depth / depth_scale = "
+                                  "metres (default 1000)"},
+                  "units": {"type": "string", "enum": ["m", "cm", "mm"]},
+                  "num_steps": {"type": "integer", "minimum": 1, "maximum": 100}, "seed": {"type": "integer"},
+                  "num_hypotheses": {"type": "integer", "minimum": 1, "maximum": 16},
+                  "voxel_size": {"type": "number"}, "refine": {"type": "boolean"},
+                  "timeout_ms": {"type": "integer", "minimum": 100}}}
 _REGISTER_BODY = {"requestBody": {"required": True, "content": {
-    "multipart/form-data": {"schema": {"type": "object", "required": ["source", "target"], "properties": {
+    "multipart/form-data": {"schema": {"oneOf": [{"type": "object", "title": "two point clouds (mode=rigid, "
+                                                  "nonrigid)", "required": ["source", "target"], "properties": {
         "source": {"type": "string", "format": "binary"}, "target": {"type": "string", "format": "binary"},
         "mode": {"type": "string", "enum": ["rigid", "nonrigid"]}, "return_warped": {"type": "boolean"},
         "match_threshold": {"type": "number", "minimum": 0, "maximum": 1},
@@ -208,29 +335,69 @@ _REGISTER_BODY = {"requestBody": {"required": True, "content": {
         "trust_angle": {"type": "number"},
         "num_hypotheses": {"type": "integer", "minimum": 1, "maximum": 16},
         "timeout_ms": {"type": "integer", "minimum": 100},
-        "return_steps": {"type": "boolean"}}}},
-    "application/json": {"schema": RegisterJSON.model_json_schema(ref_template="#/components/schemas/{model}"),
+        "return_steps": {"type": "boolean"}}}, _I2C_FORM]}},
+    "application/json": {"schema": _inline_defs(RegisterJSON.model_json_schema()),
                          "example": {"source": [[0.0, 0.0, 0.0], [0.1, 0.0, 0.0], ["..."]],
                                      "target": [[0.0, 0.0, 0.0], ["..."]], "num_hypotheses": 3}},
 }}}
 
 
-def _model_ref(pipeline: RegistrationPipeline | NonRigidPipeline) -> dict[str, str]:
+def _model_ref(pipeline: RegistrationPipeline | NonRigidPipeline | ImageToCloudPipeline) -> dict[str, str]:
     return {"name": pipeline.manifest.model_name, "version": pipeline.manifest.version}
 
 
-Call = Callable[[CancelToken], RegistrationResult | NonRigidResult]
+AnyPipeline = RegistrationPipeline | NonRigidPipeline | ImageToCloudPipeline
+AnyResult = RegistrationResult | NonRigidResult | ImageToCloudResult
+Call = Callable[[CancelToken], AnyResult]
 
 
 UNIT_M = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 
 
-async def _prepare_call(request: Request) -> tuple[RegistrationPipeline | NonRigidPipeline, Call, RegisterOptions,
-                                                  float, list[str]]:
+def _check_limits(opts: RegisterOptions, settings: Settings) -> None:
+    if opts.num_steps is not None and opts.num_steps > settings.max_num_steps:
+        raise BadInput(f"num_steps {opts.num_steps} exceeds the limit {settings.max_num_steps}")
+    if opts.num_hypotheses is not None and opts.num_hypotheses > settings.max_hypotheses:
+        raise BadInput(f"num_hypotheses {opts.num_hypotheses} exceeds the limit {settings.max_hypotheses}")
+
+
+def _prepare_image_to_cloud(request: Request, inp: ImageToCloudInputs, settings: Settings
+                            ) -> tuple[ImageToCloudPipeline, Call, RegisterOptions, float, list[str]]:
+    pipeline = _image_to_cloud(request)
+    opts = inp.opts
+    if inp.depth is None and not pipeline.rgb_available:
+        raise BadInput("mode=image_to_cloud without depth needs the RGB-only image-to-cloud model, which this server "
+                       "does not have (DIFFREG_I2C_MODEL_DIR): send the 'depth' file too (16-bit PNG registered to "
+                       "the image, depth_scale units per metre)", field="depth")
+    cloud = apply_units(inp.cloud, opts.units)
+    check_geometry(cloud, "cloud")
+    warnings = list(inp.warnings)
+    w = scale_warning(cloud)
+    if w:
+        warnings.append(f"cloud: {w}")
+    _check_limits(opts, settings)
+    k_hyp = opts.num_hypotheses or settings.default_hypotheses
+    timeout_s = opts.timeout_ms / 1000.0 if opts.timeout_ms else settings.request_timeout_s
+    f_m = UNIT_M[opts.units]
+    depth_scale = 1000.0 if opts.depth_scale is None else float(opts.depth_scale)
+
+    def call_i2c(token: CancelToken) -> ImageToCloudResult:
+        r = pipeline.register(inp.image, cloud, inp.intrinsics, inp.depth, depth_scale, num_steps=opts.num_steps,
+                              seed=opts.seed, num_hypotheses=k_hyp, refine=opts.refine, voxel_size=opts.voxel_size,
+                              progress=token.check)
+        r.transformation[:3, 3] /= f_m                                     # back in the cloud's units
+        return r
+    return pipeline, call_i2c, opts, timeout_s, warnings
+
+
+async def _prepare_call(request: Request) -> tuple[AnyPipeline, Call, RegisterOptions, float, list[str]]:
     """Parse and check the request: -> (pipeline, call(token), options, timeout in seconds, warnings)."""
     settings: Settings = request.app.state.settings
     _pipeline(request)
-    src, ref, opts = await _parse_request(request, settings)
+    parsed = await _parse_request(request, settings)
+    if isinstance(parsed, ImageToCloudInputs):
+        return _prepare_image_to_cloud(request, parsed, settings)
+    src, ref, opts = parsed
     pipeline: RegistrationPipeline | NonRigidPipeline = \
         _nonrigid(request) if opts.mode == "nonrigid" else _pipeline(request)
     src, ref = apply_units(src, opts.units), apply_units(ref, opts.units)
@@ -280,22 +447,25 @@ async def _prepare_call(request: Request) -> tuple[RegistrationPipeline | NonRig
     return pipeline, call, opts, timeout_s, warnings
 
 
-def _record(request: Request, result: RegistrationResult | NonRigidResult) -> None:
+def _record(request: Request, result: AnyResult) -> None:
     m: Metrics = request.app.state.metrics
     m.observe_stages(result.timings_ms)
     if isinstance(result, RegistrationResult):
         m.ambiguity.observe(result.ambiguity)
 
 
-def _respond(result: RegistrationResult | NonRigidResult, pipeline: RegistrationPipeline | NonRigidPipeline,
-             rid: str, opts: RegisterOptions, warnings: list[str]) -> dict[str, Any]:
+def _respond(result: AnyResult, pipeline: AnyPipeline, rid: str, opts: RegisterOptions,
+             warnings: list[str]) -> dict[str, Any]:
+    if isinstance(result, ImageToCloudResult):
+        return image_to_cloud_response(result, rid, warnings)
     if isinstance(result, NonRigidResult):
         return nonrigid_response(result, _model_ref(pipeline), rid, warnings)
     return register_response(result, _model_ref(pipeline), rid, opts.return_steps, warnings)
 
 
 @router.post("/register", summary="Register two point clouds", description=REGISTER_DOC,
-             response_model=RegisterResponse | NonRigidResponse, response_model_exclude_none=True,
+             response_model=RegisterResponse | NonRigidResponse | ImageToCloudResponse,
+             response_model_exclude_none=True,
              responses=_REGISTER_RESPONSES,
              openapi_extra=_REGISTER_BODY)
 async def register(request: Request) -> JSONResponse:

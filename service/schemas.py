@@ -8,17 +8,30 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 if TYPE_CHECKING:
     from service.pipeline import RegistrationResult
+    from service.pipeline.image_to_cloud import ImageToCloudResult
     from service.pipeline.nonrigid import NonRigidResult
 
 EXAMPLE_T = [[1.0, 0.0, 0.0, 0.1], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
+
+
+class IntrinsicsModel(BaseModel):
+    """Pinhole intrinsics of the uploaded image, pixels, OpenCV convention (integer pixel centres)."""
+
+    model_config = ConfigDict(extra="forbid")
+    fx: float = Field(..., gt=0, allow_inf_nan=False, description="focal length along u, pixels")
+    fy: float = Field(..., gt=0, allow_inf_nan=False, description="focal length along v, pixels")
+    cx: float = Field(..., allow_inf_nan=False, description="principal point u, pixels (inside the image)")
+    cy: float = Field(..., allow_inf_nan=False, description="principal point v, pixels (inside the image)")
 
 
 class RegisterOptions(BaseModel):
     """Options shared by multipart form fields and the JSON body."""
 
     model_config = ConfigDict(extra="forbid")
-    mode: str = Field("rigid", pattern="^(rigid|nonrigid)$", description="rigid: one 4x4 transformation; "
-                      "nonrigid: correspondences and a dense flow for a deforming source (README: Non-rigid mode)")
+    mode: str = Field("rigid", pattern="^(rigid|nonrigid|image_to_cloud)$", description="rigid: one 4x4 "
+                      "transformation; nonrigid: correspondences and a dense flow for a deforming source (README: "
+                      "Non-rigid mode); image_to_cloud: the camera pose of an image (files image, cloud and "
+                      "optional depth) in a cloud (README: Image-to-cloud mode)")
     num_steps: int | None = Field(None, ge=1, le=100, description="DDIM steps S (default: the model's, see /models)")
     seed: int = Field(0, ge=0, le=2**32 - 1, description="seed of the initial noise and RANSAC (same seed, same answer)")
     voxel_size: float | None = Field(None, ge=0.005, le=0.5,
@@ -47,6 +60,10 @@ class RegisterOptions(BaseModel):
                                        "farther than this from init's (same units as the clouds)")
     trust_angle: float = Field(180.0, gt=0, le=180, description="with init: discard answers rotated more than this "
                                "(deg) from init's rotation")
+    intrinsics: IntrinsicsModel | None = Field(None, description="mode=image_to_cloud (required): the image's "
+                                               "{fx, fy, cx, cy} in pixels (a JSON object in a form field)")
+    depth_scale: float | None = Field(None, gt=0, le=1e6, allow_inf_nan=False, description="mode=image_to_cloud: "
+                                      "depth value / depth_scale = metres (default 1000: millimetres)")
 
     @model_validator(mode="after")
     def _check_prior(self) -> "RegisterOptions":
@@ -64,7 +81,19 @@ class RegisterOptions(BaseModel):
                 raise ValueError("init must be rigid: orthonormal rotation with det +1 and last row [0, 0, 0, 1]")
         if self.trust_radius is not None and self.init is None:
             raise ValueError("trust_radius needs init")
-        if self.mode == "nonrigid":
+        if self.mode != "image_to_cloud" and (self.intrinsics is not None or self.depth_scale is not None):
+            raise ValueError("intrinsics and depth_scale need mode=image_to_cloud")
+        if self.mode == "image_to_cloud":
+            if self.intrinsics is None:
+                raise ValueError("mode=image_to_cloud needs intrinsics: a JSON object {\"fx\": .., \"fy\": .., "
+                                 "\"cx\": .., \"cy\": ..} in pixels of the uploaded image")
+            other = [k for k, bad in (("dof", self.dof != 6), ("gravity", self.gravity is not None),
+                                      ("init", self.init is not None), ("return_steps", self.return_steps),
+                                      ("return_warped", self.return_warped),
+                                      ("match_threshold", self.match_threshold is not None)) if bad]
+            if other:
+                raise ValueError(f"{', '.join(other)}: not available with mode=image_to_cloud")
+        elif self.mode == "nonrigid":
             rigid_only = [k for k, bad in (("dof", self.dof != 6), ("gravity", self.gravity is not None),
                                            ("init", self.init is not None), ("refine", self.refine is False),
                                            ("num_hypotheses", (self.num_hypotheses or 1) > 1),
@@ -154,6 +183,44 @@ class NonRigidResponse(BaseModel):
     request_id: str
 
 
+class ImageToCloudResponse(BaseModel):
+    mode: str = Field("image_to_cloud", description="the mode that answered")
+    transformation: list[list[float]] = Field(..., description="4x4 T_cloud_to_camera: p_cam = R p_cloud + t "
+                                              "(x right, y down, z forward; pixel = K p_cam / z); translation in "
+                                              "the cloud's units", examples=[EXAMPLE_T])
+    used_depth: bool = Field(..., description="true: the depth map was back-projected and registered in 3-D; "
+                             "false: RGB only (learned 2-D/3-D matches + PnP)")
+    registered: bool = Field(..., description="false when no pose was found (RGB only: PnP had < 6 inliers); the "
+                             "transformation is then the identity")
+    correspondences: list[tuple[float, float, int, float, float]] = Field(
+        ..., description="[u, v, cloud index, confidence, reprojection error px]: a pixel of the uploaded image and "
+        "a point of the uploaded cloud; error -1 when the point is behind the camera")
+    num_correspondences: int
+    num_inliers: int = Field(..., description="correspondences whose reprojection error under the answer is below "
+                             "inlier_threshold_px")
+    inlier_threshold_px: float = Field(..., description="RGB-D: 5 % of the image width; RGB only: one patch of the "
+                                       "model's training size, in the uploaded image's pixels")
+    reprojection_error_px: float | None = Field(None, description="median reprojection error of the inliers")
+    image_size: dict[str, int]
+    intrinsics: dict[str, float]
+    num_depth_points: int = Field(..., description="back-projected depth pixels registered (0 without depth)")
+    num_superpoints: dict[str, int]
+    fitness: float | None = Field(None, description="RGB-D: share of the depth points with a cloud point within 2 x "
+                                  "voxel_size after alignment (rigid mode's fitness)")
+    inlier_rmse: float | None = Field(None, description="RGB-D: RMSE (m) over those points")
+    status: str | None = Field(None, description="RGB-D: ok | uncertain | failed of the 3-D registration (calibrated, "
+                               "absent without a calibration); RGB only: failed when no pose was found")
+    confidence: float | None = Field(None, ge=0.0, le=1.0, description="RGB-D: calibrated probability that the "
+                                     "3-D registration is right (README: Trust)")
+    num_steps: int
+    seed: int
+    warnings: list[str] = Field(default_factory=list)
+    timings_ms: dict[str, float]
+    model: ModelRef = Field(..., description="the model that answered: the rigid model for RGB-D, the "
+                            "image-to-cloud model for RGB only")
+    request_id: str
+
+
 class Problem(BaseModel):
     """RFC 9457 problem details."""
 
@@ -208,3 +275,24 @@ def nonrigid_response(result: "NonRigidResult", model: dict[str, str], request_i
     if result.warped_source is not None:
         doc["warped_source"] = np.round(result.warped_source, 6).tolist()
     return doc
+
+
+def image_to_cloud_response(result: "ImageToCloudResult", request_id: str,
+                            warnings: list[str] = ()) -> dict[str, Any]:  # type: ignore[assignment]
+    """The JSON answer of /register with mode=image_to_cloud (and of its /jobs results)."""
+    rows = [[round(float(u), 2), round(float(v), 2), int(j), round(float(c), 6), round(float(e), 3)]
+            for u, v, j, c, e in result.correspondences]
+    return ImageToCloudResponse(
+        transformation=result.transformation.tolist(), used_depth=result.used_depth, registered=result.registered,
+        correspondences=rows, num_correspondences=len(rows), num_inliers=result.num_inliers,
+        inlier_threshold_px=round(result.inlier_threshold_px, 3),
+        reprojection_error_px=None if result.reprojection_error_px is None else round(result.reprojection_error_px, 3),
+        image_size={"width": result.image_size[0], "height": result.image_size[1]},
+        intrinsics=result.intrinsics.as_dict(), num_depth_points=result.num_depth_points,
+        num_superpoints=result.num_superpoints,
+        fitness=None if result.fitness is None else round(result.fitness, 6),
+        inlier_rmse=None if result.inlier_rmse is None else round(result.inlier_rmse, 6),
+        status=result.status, confidence=None if result.confidence is None else round(result.confidence, 6),
+        num_steps=result.num_steps, seed=result.seed, warnings=list(warnings), timings_ms=result.timings_ms,
+        model=result.model, request_id=request_id,
+    ).model_dump(exclude_none=True)

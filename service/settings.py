@@ -10,6 +10,7 @@ from service.pipeline import DEFAULT_HYPOTHESES
 
 DEFAULT_MODEL_DIR = Path(__file__).resolve().parents[1] / "artifacts" / "diffreg-pc2pc-0.2.0"
 DEFAULT_NONRIGID_MODEL_DIR = Path(__file__).resolve().parents[1] / "artifacts" / "diffreg-nonrigid-0.1.0"
+DEFAULT_I2C_MODEL_DIR = Path(__file__).resolve().parents[1] / "artifacts" / "diffreg-i2c-0.1.0"
 
 
 class Settings(BaseSettings):
@@ -18,6 +19,11 @@ class Settings(BaseSettings):
     model_dir: Path = Field(DEFAULT_MODEL_DIR, description="folder holding manifest.json and the ONNX graphs")
     nonrigid_model_dir: Path | None = Field(DEFAULT_NONRIGID_MODEL_DIR, description="model of mode=nonrigid; "
                                             "a folder without manifest.json (or 'none') disables that mode")
+    i2c_model_dir: Path | None = Field(DEFAULT_I2C_MODEL_DIR, description="learned model of mode=image_to_cloud "
+                                       "for RGB-only requests; a folder without manifest.json (or 'none') disables "
+                                       "them (RGB-D requests use the rigid model and always work)")
+    max_image_pixels: int = Field(4096 * 4096, ge=256, description="largest accepted image or depth map, pixels "
+                                  "(checked from the file header before decoding)")
     ort_threads: int = Field(2, ge=1, le=64, description="onnxruntime intra-op threads per process")
     max_upload_mb: float = Field(200.0, gt=0, description="largest accepted request body")
     max_points: int = Field(5_000_000, ge=10, description="largest accepted cloud, points")

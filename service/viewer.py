@@ -104,7 +104,7 @@ async def register_png(request: Request, width: int = Query(800, ge=64, le=4096,
         # (pipeline, call, options, timeout_s[, warnings])
         _, call, opts, timeout_s, *rest = await _prepare_call(request)
         if getattr(opts, "mode", "rigid") != "rigid":
-            raise BadInput("/register.png draws rigid registrations only; send mode=nonrigid to /register",
+            raise BadInput(f"/register.png draws rigid registrations only; send mode={getattr(opts, 'mode', '')} to /register",
                            field="mode")
         units = getattr(opts, "units", "m")
         clouds = _clouds_of(call) or await _reparse(request, units)

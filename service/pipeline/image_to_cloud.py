@@ -1,0 +1,428 @@
+"""ImageToCloudPipeline: the camera pose of an image in a point cloud (``mode=image_to_cloud``, issue #5).
+
+The answer is ``T_cloud_to_camera`` (p_cam = R p_cloud + t; pixel = K p_cam / z, OpenCV convention).
+
+With a depth map (RGB-D), no learned 2-D model is needed: the depth is a cloud in the camera frame.
+
+    depth (H, W) -> back-project the valid pixels with K (pixel grid subsampled to <= MAX_DEPTH_POINTS)
+          -> RegistrationPipeline.register(source = depth cloud, target = cloud)   (the rigid 3D-3D mode)
+          -> T_camera_to_cloud, inverted -> T_cloud_to_camera
+          -> its correspondences, source points replaced by their pixels: 2-D / 3-D correspondences
+
+RGB only (needs the learned image-to-cloud model, variant "i2c", DIFFREG_I2C_MODEL_DIR):
+
+    image -> resized to about the model's training pixel count (K scaled with it) -> backbone.onnx once
+          (image patches + cloud superpoints) -> DDIM loop with denoiser.onnx over the P x M matching matrix
+          (x_T ~ the variant's noise) -> mutual-max patch <-> superpoint correspondences
+          -> cv2.solvePnPRansac, then Levenberg-Marquardt refinement on its inliers
+
+Both paths report the same things: correspondences as rows [u, v, cloud index, confidence, reprojection
+error (px)] in the uploaded image's pixels and the uploaded cloud's indices, ``num_inliers`` (rows whose
+reprojection error under the answer is below ``inlier_threshold_px``) and the median reprojection error of
+those inliers.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+from service.errors import BadInput, ModelContractError
+from service.pipeline import DEFAULT_HYPOTHESES, MIN_SUPERPOINTS, Progress, RegistrationPipeline, _input_index
+from service.pipeline.ddim import DdimSchedule, ddim_step, initial_noise
+from service.pipeline.images import Intrinsics
+from service.pipeline.manifest import ModelManifest
+from service.pipeline.pose import make_transform
+from service.pipeline.preprocess import CloudInputs, prepare_cloud
+
+log = logging.getLogger("diffreg")
+F64 = NDArray[np.float64]
+
+MAX_DEPTH_POINTS = 100_000     # back-projected depth pixels handed to the rigid pipeline
+DEPTH_INVALID = (0, 65535)     # 0: no return; 65535: saturated / invalid in 7-Scenes and many Kinect dumps
+INLIER_PX_PER_WIDTH = 0.05     # RGB-D inlier gate: 5 % of the image width (32 px at 640; one 8-px patch at 160)
+PNP_DEFAULTS = {"min_confidence": 0.05, "reprojection_px": 8.0, "ransac_iterations": 2000, "refine_iterations": 10}
+BACKBONE_INPUTS = ("image", "img_pixels", "cloud_patch_feats", "cloud_point_feats", "cloud_points_c",
+                   "cloud_normals_c")                                    # export/export_i2c.py's graph contract
+BACKBONE_OUTPUTS = ("img_feats", "cloud_feats")
+DENOISER_INPUTS = ("x_t", "t", "img_feats", "cloud_feats", "img_pixels", "cloud_points_c")
+NOISE_KINDS = {"gaussian": "deformable", "deformable": "deformable", "rigid": "rigid"}   # -> ddim.initial_noise
+
+
+# ------------------------------------------------------------------------------------------------- geometry
+
+def backproject(depth: NDArray[np.integer], k: Intrinsics, depth_scale: float,
+                max_points: int = MAX_DEPTH_POINTS) -> tuple[F64, F64]:
+    """Valid depth pixels -> camera-frame points (n, 3) metres and their pixels (n, 2) as (u, v).
+
+    z = depth / depth_scale; x = (u - cx) / fx z; y = (v - cy) / fy z. When more than ``max_points`` pixels
+    are valid, a regular pixel grid (every s-th row and column) keeps the subsample spread over the image."""
+    valid = np.ones(depth.shape, dtype=bool)
+    for bad in DEPTH_INVALID:
+        valid &= depth != bad
+    n = int(valid.sum())
+    s = max(1, math.ceil(math.sqrt(n / max_points))) if max_points > 0 else 1
+    if s > 1:
+        grid = np.zeros_like(valid)
+        grid[::s, ::s] = True
+        valid &= grid
+    v, u = np.nonzero(valid)
+    if len(u) > max_points:                                               # the grid's rounding: trim evenly
+        keep = np.linspace(0, len(u) - 1, max_points).round().astype(np.int64)
+        v, u = v[keep], u[keep]
+    z = depth[v, u].astype(np.float64) / float(depth_scale)
+    pts = np.stack([(u - k.cx) / k.fx * z, (v - k.cy) / k.fy * z, z], axis=1)
+    return pts, np.stack([u, v], axis=1).astype(np.float64)
+
+
+def project(t_cloud_to_camera: F64, k: Intrinsics, points: F64) -> tuple[F64, F64]:
+    """Cloud points (n, 3) -> pixels (n, 2) (u, v) and camera depth z (n,)."""
+    pc = np.asarray(points, np.float64) @ t_cloud_to_camera[:3, :3].T + t_cloud_to_camera[:3, 3]
+    z = pc[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = np.stack([k.fx * pc[:, 0] / z + k.cx, k.fy * pc[:, 1] / z + k.cy], axis=1)
+    return uv, z
+
+
+def reprojection_errors(t_cloud_to_camera: F64, k: Intrinsics, points: F64, pixels: F64) -> F64:
+    """|project(p) - pixel| in pixels, (n,); +inf for points behind (or within 1 mm of) the camera."""
+    if len(points) == 0:
+        return np.zeros(0)
+    uv, z = project(t_cloud_to_camera, k, points)
+    err = np.hypot(uv[:, 0] - pixels[:, 0], uv[:, 1] - pixels[:, 1])
+    return np.where(z > 1e-3, err, np.inf)
+
+
+def mutual_max(plan: NDArray[np.floating], min_confidence: float) -> F64:
+    """Entries that are the maximum of their row and of their column, with mass >= min_confidence:
+    (P, M) -> (K, 3) [row, col, mass], by mass, descending."""
+    if plan.size == 0:
+        return np.zeros((0, 3))
+    j = plan.argmax(axis=1)
+    i = np.arange(plan.shape[0])
+    ok = plan.argmax(axis=0)[j] == i
+    r, c = i[ok], j[ok]
+    conf = plan[r, c].astype(np.float64)
+    keep = conf >= min_confidence
+    r, c, conf = r[keep], c[keep], conf[keep]
+    order = np.argsort(-conf, kind="stable")
+    return np.stack([r[order], c[order], conf[order]], axis=1).astype(np.float64)
+
+
+def patch_grid(width: int, height: int, stride: int) -> NDArray[np.float32]:
+    """Centre pixels (u, v) of the stride x stride patches, row-major: -> (P, 2) float32 (the order of the
+    image backbone's flattened stride-s feature map; same rule as models.data.i2c_dataset.patch_grid)."""
+    rows, cols = np.mgrid[0:height // stride, 0:width // stride]
+    uv = np.stack([cols.ravel(), rows.ravel()], axis=1) * stride + (stride - 1) / 2.0
+    return uv.astype(np.float32)
+
+
+def _cv2() -> Any:
+    try:
+        import cv2
+    except ImportError:
+        return None
+    cv2.setNumThreads(1)
+    return cv2
+
+
+def solve_pnp(pixels: F64, points: F64, k: Intrinsics, threshold_px: float, iterations: int, seed: int
+              ) -> tuple[F64 | None, NDArray[np.bool_]]:
+    """PnP + RANSAC (cv2.solvePnPRansac, EPnP hypotheses), then Levenberg-Marquardt on the inliers:
+    pixels (n, 2), points (n, 3) -> (T_cloud_to_camera or None, inlier mask (n,))."""
+    cv2 = _cv2()
+    n = len(points)
+    none = (None, np.zeros(n, dtype=bool))
+    if cv2 is None or n < 6:
+        return none
+    obj = np.ascontiguousarray(points, np.float64).reshape(-1, 1, 3)
+    img = np.ascontiguousarray(pixels, np.float64).reshape(-1, 1, 2)
+    kk = k.matrix()
+    cv2.setRNGSeed(int(seed) % (2 ** 31))                                # same request, same answer
+    try:
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, kk, None, iterationsCount=int(iterations),
+                                                 reprojectionError=float(threshold_px), confidence=0.9999,
+                                                 flags=cv2.SOLVEPNP_EPNP)
+    except cv2.error as e:
+        log.info(f"solvePnPRansac failed: {e}")
+        return none
+    if not ok or inl is None or len(inl) < 6:
+        return none
+    idx = inl.ravel()
+    try:
+        rvec, tvec = cv2.solvePnPRefineLM(obj[idx], img[idx], kk, None, rvec, tvec)
+    except cv2.error:
+        pass
+    r, _ = cv2.Rodrigues(rvec)
+    t = make_transform(r, tvec.ravel())
+    mask = reprojection_errors(t, k, points, pixels) < threshold_px
+    return t, mask
+
+
+# ------------------------------------------------------------------------------------------------- results
+
+@dataclass
+class ImageToCloudResult:
+    transformation: F64                  # (4, 4) T_cloud_to_camera, p_cam = R p_cloud + t
+    used_depth: bool
+    registered: bool                     # False: no pose found (RGB-only PnP without enough inliers)
+    correspondences: F64                 # (K, 5) [u, v, cloud index, confidence, reprojection error px]
+    num_inliers: int
+    inlier_threshold_px: float
+    reprojection_error_px: float | None  # median over the inliers
+    num_steps: int
+    seed: int
+    num_superpoints: dict[str, int]
+    num_depth_points: int                # back-projected pixels registered (0 without depth)
+    image_size: tuple[int, int]          # (width, height) of the uploaded image
+    intrinsics: Intrinsics
+    model: dict[str, str]                # the model that answered (rigid for RGB-D, i2c for RGB only)
+    fitness: float | None = None         # RGB-D: of the depth cloud on the cloud (rigid mode's semantics)
+    inlier_rmse: float | None = None
+    status: str | None = None            # RGB-D: the rigid calibration's; RGB only: "failed" without a pose
+    confidence: float | None = None
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+def _model_ref(manifest: ModelManifest) -> dict[str, str]:
+    return {"name": manifest.model_name, "version": manifest.version}
+
+
+def _finish(t: F64, k: Intrinsics, pixels: F64, cloud_idx: NDArray[np.int64], conf: F64, cloud: F64,
+            threshold: float) -> tuple[F64, int, float | None]:
+    """Rows [u, v, index, confidence, error], the inlier count and the inliers' median error."""
+    err = reprojection_errors(t, k, cloud[cloud_idx], pixels) if len(cloud_idx) else np.zeros(0)
+    inl = err < threshold
+    rows = np.concatenate([pixels, cloud_idx[:, None].astype(np.float64), conf[:, None],
+                           np.where(np.isfinite(err), err, -1.0)[:, None]], axis=1) if len(cloud_idx) \
+        else np.zeros((0, 5))
+    return rows, int(inl.sum()), float(np.median(err[inl])) if inl.any() else None
+
+
+# ------------------------------------------------------------------------------------------------- i2c model
+
+class I2CModel:
+    """The learned RGB-only model (variant "i2c"): manifest + two contract-checked graphs."""
+
+    def __init__(self, manifest: ModelManifest, threads: int) -> None:
+        if manifest.data.get("variant") != "i2c":
+            raise ModelContractError(f"{manifest.path}: variant {manifest.data.get('variant')!r}, expected 'i2c'")
+        self.manifest = manifest
+        self.config = manifest.config
+        self.backbone = manifest.open_graph("backbone", threads)
+        self.denoiser = manifest.open_graph("denoiser", threads)
+        for graph, want in ((self.backbone, BACKBONE_INPUTS), (self.denoiser, DENOISER_INPUTS)):
+            got = [v.name for v in graph.session.get_inputs()]
+            if sorted(got) != sorted(want):
+                raise ModelContractError(f"{graph.name}: inputs {got}; the image-to-cloud pipeline feeds {list(want)}")
+        outs = set(self.backbone.output_names)
+        if not set(BACKBONE_OUTPUTS) <= outs or "x0_pred" not in self.denoiser.output_names:
+            raise ModelContractError(f"i2c graphs: outputs {sorted(outs)} / {self.denoiser.output_names}; need "
+                                     f"{list(BACKBONE_OUTPUTS)} and x0_pred")
+        im = self.config.get("image", {})
+        self.stride = int(im.get("stride", 8))
+        self.train_size = (int(im.get("width", 160)), int(im.get("height", 120)))
+        noise = self.config.get("matching", {}).get("noise", "gaussian")
+        if noise not in NOISE_KINDS:
+            raise ModelContractError(f"i2c manifest: unknown matching.noise {noise!r}")
+        self.noise = NOISE_KINDS[noise]
+        self.pose_cfg = {**PNP_DEFAULTS, **self.config.get("pose", {})}
+
+    @classmethod
+    def load(cls, model_dir: Path | str, threads: int = 2) -> "I2CModel":
+        return cls(ModelManifest.load(Path(model_dir)), threads)
+
+    def input_size(self, width: int, height: int) -> tuple[int, int]:
+        """The size the image is resized to: about the training pixel count, aspect kept, multiples of the
+        stride (at least 2 patches per side)."""
+        tw, th = self.train_size
+        s = math.sqrt(tw * th / float(width * height))
+        st = self.stride
+        return (max(2 * st, int(round(width * s / st)) * st), max(2 * st, int(round(height * s / st)) * st))
+
+    def plans(self, image01: NDArray[np.float32], pixels: NDArray[np.float32], ci: CloudInputs,
+              num_steps: int | None, seed: int, num_hypotheses: int, tick: Progress
+              ) -> tuple[list[NDArray[np.float32]], int, dict[str, float]]:
+        """Backbone once, then ``num_hypotheses`` DDIM chains: -> final x0_pred (P, M) of each, S, timings."""
+        ms: dict[str, float] = {}
+        tick("backbone", 0, 1)
+        t0 = time.perf_counter()
+        bb = self.backbone.run(image=image01.transpose(2, 0, 1)[None], img_pixels=pixels,
+                               cloud_patch_feats=ci.patch_feats, cloud_point_feats=ci.point_feats,
+                               cloud_points_c=ci.points_c, cloud_normals_c=ci.normals_c)
+        ms["backbone"] = round((time.perf_counter() - t0) * 1000.0, 2)
+        schedule = DdimSchedule.from_manifest(self.manifest.data["schedule"], num_steps)
+        feats = {"img_feats": bb["img_feats"], "cloud_feats": bb["cloud_feats"], "img_pixels": pixels,
+                 "cloud_points_c": ci.points_c}
+        shape = (len(pixels), len(ci.points_c))
+        t_dtype = self.denoiser.dtype("t")
+        total = num_hypotheses * schedule.num_steps
+        out = []
+        t0 = time.perf_counter()
+        for k in range(num_hypotheses):
+            x_t = initial_noise(self.noise, np.random.default_rng([seed, k]), shape, 1.0)
+            x0 = x_t
+            for i, t in enumerate(schedule.timesteps[:-1]):
+                tick("denoise", k * schedule.num_steps + i, total)
+                x0 = self.denoiser.run(x_t=x_t, t=np.array([t], dtype=t_dtype), **feats)["x0_pred"]
+                x_t = ddim_step(schedule, i, x_t, x0).astype(np.float32)
+            out.append(x0)
+        ms["denoise"] = round((time.perf_counter() - t0) * 1000.0, 2)
+        return out, schedule.num_steps, ms
+
+    def info(self) -> dict[str, Any]:
+        return self.manifest.info()
+
+
+# ------------------------------------------------------------------------------------------------- pipeline
+
+class ImageToCloudPipeline:
+    """RGB-D through the loaded rigid pipeline (always available); RGB only through an ``I2CModel``."""
+
+    def __init__(self, rigid: RegistrationPipeline, i2c: I2CModel | None = None) -> None:
+        self.rigid = rigid
+        self.i2c = i2c
+        self.manifest = rigid.manifest if i2c is None else i2c.manifest   # what /models shows for the mode
+
+    @classmethod
+    def load(cls, rigid: RegistrationPipeline, i2c_dir: Path | str | None, threads: int = 2) -> "ImageToCloudPipeline":
+        """``i2c_dir`` without a manifest.json (or None) disables RGB-only requests; a present but broken model
+        raises ModelContractError (the service must not become ready)."""
+        if i2c_dir is None or not (Path(i2c_dir) / "manifest.json").is_file():
+            return cls(rigid, None)
+        if _cv2() is None:
+            raise ModelContractError(f"{i2c_dir}: the image-to-cloud model needs OpenCV (pip install "
+                                     "opencv-python-headless) for PnP")
+        return cls(rigid, I2CModel.load(i2c_dir, threads))
+
+    @property
+    def rgb_available(self) -> bool:
+        return self.i2c is not None
+
+    def register(self, image: NDArray[np.uint8], cloud: NDArray[np.floating], intrinsics: Intrinsics,
+                 depth: NDArray[np.integer] | None = None, depth_scale: float = 1000.0, *,
+                 num_steps: int | None = None, seed: int = 0, num_hypotheses: int = DEFAULT_HYPOTHESES,
+                 refine: bool = True, voxel_size: float | None = None,
+                 progress: Progress | None = None) -> ImageToCloudResult:
+        """image (H, W, 3) uint8, cloud (n, 3) metres, intrinsics of the image, optional depth (H, W) registered
+        to the image (value / depth_scale = metres) -> ImageToCloudResult (T_cloud_to_camera)."""
+        tick: Progress = progress or (lambda stage, done, total: None)
+        cloud64 = np.asarray(cloud, np.float64)
+        if depth is not None:
+            return self._rgbd(image, cloud64, intrinsics, depth, depth_scale, num_steps, seed, num_hypotheses,
+                              refine, voxel_size, tick)
+        if self.i2c is None:
+            raise BadInput("this server registers images to clouds only with a depth map: send the 'depth' field "
+                           "(16-bit PNG registered to the image); it has no RGB-only image-to-cloud model "
+                           "(DIFFREG_I2C_MODEL_DIR)", field="depth")
+        return self._rgb(image, cloud64, intrinsics, num_steps, seed, num_hypotheses, tick)
+
+    # ---------------------------------------------------------------------------------------------- RGB-D
+    def _rgbd(self, image: NDArray[np.uint8], cloud: F64, k: Intrinsics, depth: NDArray[np.integer],
+              depth_scale: float, num_steps: int | None, seed: int, num_hypotheses: int, refine: bool,
+              voxel_size: float | None, tick: Progress) -> ImageToCloudResult:
+        h, w = image.shape[:2]
+        tick("backproject", 0, 1)
+        t0 = time.perf_counter()
+        pts, pix = backproject(depth, k, depth_scale)
+        ms = {"backproject": round((time.perf_counter() - t0) * 1000.0, 2)}
+        if len(pts) < 3:
+            raise BadInput(f"depth: only {len(pts)} valid pixels", field="depth")
+        try:
+            r = self.rigid.register(pts, cloud, num_steps=num_steps, seed=seed, voxel_size=voxel_size,
+                                    refine=refine, num_hypotheses=num_hypotheses, progress=tick)
+        except BadInput as e:                                              # name the upload it came from
+            if e.field == "source":
+                raise BadInput(e.detail.replace("source:", "depth (back-projected):", 1), field="depth") from None
+            if e.field == "target":
+                raise BadInput(e.detail.replace("target:", "cloud:", 1), field="cloud") from None
+            raise
+        t1 = time.perf_counter()
+        t_c2cam = np.linalg.inv(r.transformation)
+        t_c2cam[3] = [0.0, 0.0, 0.0, 1.0]
+        corr = r.correspondences
+        si, ci = corr[:, 0].astype(np.int64), corr[:, 1].astype(np.int64)
+        thr = INLIER_PX_PER_WIDTH * w
+        rows, n_in, med = _finish(t_c2cam, k, pix[si], ci, corr[:, 2], cloud, thr)
+        ms.update({key: v for key, v in r.timings_ms.items() if key != "total"})
+        ms["correspondences"] = round((time.perf_counter() - t1) * 1000.0, 2)
+        ms["total"] = round(sum(ms.values()), 2)
+        return ImageToCloudResult(
+            transformation=t_c2cam, used_depth=True, registered=True, correspondences=rows, num_inliers=n_in,
+            inlier_threshold_px=thr, reprojection_error_px=med, num_steps=r.num_steps, seed=seed,
+            num_superpoints={"depth": r.num_superpoints["source"], "cloud": r.num_superpoints["target"]},
+            num_depth_points=len(pts), image_size=(w, h), intrinsics=k, model=_model_ref(self.rigid.manifest),
+            fitness=r.fitness, inlier_rmse=r.inlier_rmse, status=r.status, confidence=r.confidence,
+            timings_ms=ms)
+
+    # ---------------------------------------------------------------------------------------------- RGB only
+    def _rgb(self, image: NDArray[np.uint8], cloud: F64, k: Intrinsics, num_steps: int | None, seed: int,
+             num_hypotheses: int, tick: Progress) -> ImageToCloudResult:
+        from PIL import Image
+
+        m = self.i2c
+        assert m is not None
+        h, w = image.shape[:2]
+        ms: dict[str, float] = {}
+        tick("preprocess", 0, 1)
+        t0 = time.perf_counter()
+        c = cloud.mean(0)                                                  # re-centre before float32 work
+        ci = prepare_cloud(cloud - c, m.config["preprocess"])
+        if len(ci.points_c) < MIN_SUPERPOINTS:
+            raise BadInput(f"cloud: only {len(ci.points_c)} superpoints at the "
+                           f"{m.config['preprocess']['coarse_voxel']} m grid (extent "
+                           f"{np.ptp(cloud, axis=0).round(3).tolist()} m); need {MIN_SUPERPOINTS}. Is it in metres?",
+                           field="cloud")
+        iw, ih = m.input_size(w, h)
+        small = image if (iw, ih) == (w, h) else \
+            np.asarray(Image.fromarray(image).resize((iw, ih), Image.Resampling.BILINEAR), dtype=np.uint8)
+        sx, sy = iw / w, ih / h
+        pix_small = patch_grid(iw, ih, m.stride)
+        ms["preprocess"] = round((time.perf_counter() - t0) * 1000.0, 2)
+        k_hyp = max(1, int(num_hypotheses))
+        plans, steps, t_ms = m.plans(small.astype(np.float32) / 255.0, pix_small, ci, num_steps, seed, k_hyp, tick)
+        ms.update(t_ms)
+        tick("pose", 0, k_hyp)
+        t0 = time.perf_counter()
+        cfg = m.pose_cfg
+        thr = float(cfg["reprojection_px"]) / sx                           # one training-size patch, in our pixels
+        pix_full = np.stack([(pix_small[:, 0] + 0.5) / sx - 0.5, (pix_small[:, 1] + 0.5) / sy - 0.5], 1)
+        sp = ci.points_c.astype(np.float64)                                # centred cloud frame
+        best: tuple[int, F64 | None, F64] = (-1, None, np.zeros((0, 3)))
+        for kk, plan in enumerate(plans):
+            tick("pose", kk, k_hyp)
+            corr = mutual_max(plan, float(cfg["min_confidence"]))
+            i, j = corr[:, 0].astype(np.int64), corr[:, 1].astype(np.int64)
+            t_c, mask = solve_pnp(pix_full[i], sp[j], k, thr, int(cfg["ransac_iterations"]), seed + kk)
+            score = int(mask.sum()) if t_c is not None else 0
+            if score > best[0]:
+                best = (score, t_c, corr)
+        _, t_c, corr = best
+        registered = t_c is not None
+        t_c2cam = t_c @ make_transform(np.eye(3), -c) if t_c is not None else np.eye(4)   # un-centre the cloud
+        cloud_idx = _input_index(ci, corr[:, 1], cKDTree(ci.points_f))     # superpoint -> an uploaded point
+        rows, n_in, med = _finish(t_c2cam, k, pix_full[corr[:, 0].astype(np.int64)], cloud_idx, corr[:, 2],
+                                  cloud, thr)
+        if not registered:
+            n_in, med = 0, None
+        ms["pose"] = round((time.perf_counter() - t0) * 1000.0, 2)
+        ms["total"] = round(sum(ms.values()), 2)
+        return ImageToCloudResult(
+            transformation=t_c2cam, used_depth=False, registered=registered, correspondences=rows,
+            num_inliers=n_in, inlier_threshold_px=thr, reprojection_error_px=med, num_steps=steps, seed=seed,
+            num_superpoints={"patches": len(pix_small), "cloud": len(ci.points_c)}, num_depth_points=0,
+            image_size=(w, h), intrinsics=k, model=_model_ref(m.manifest),
+            status=None if registered else "failed", timings_ms=ms)
+
+    def info(self) -> dict[str, Any]:
+        """What /models and /readyz say about the mode."""
+        return {"rgbd": {"available": True, "model": _model_ref(self.rigid.manifest)},
+                "rgb": {"available": self.i2c is not None,
+                        "model": _model_ref(self.i2c.manifest) if self.i2c is not None else None}}
