@@ -7,7 +7,7 @@ PORT    ?= 8000
 MODEL   ?= artifacts/diffreg-pc2pc-0.2.0
 CKPT    ?= models/checkpoints/diffreg-pc2pc-0.2.0.pt
 
-.PHONY: serve test test-all train train-nonrigid export export-nonrigid bench golden install-service install-dev system-deps clean
+.PHONY: serve test test-all train train-nonrigid train-i2c export export-nonrigid export-i2c bench golden install-service install-dev system-deps clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -47,6 +47,13 @@ train-nonrigid: install-dev       ## mode=nonrigid: generate 600 deforming seque
 export-nonrigid: install-dev      ## non-rigid checkpoint -> artifacts/diffreg-nonrigid-0.1.0 (S=1, tuned threshold)
 	$(BIN)/python export/export_onnx.py --checkpoint models/checkpoints/diffreg-nonrigid-0.1.0.pt \
 	  --out artifacts/diffreg-nonrigid-0.1.0 --set diffusion.num_inference_steps=1 --set flow.match_threshold=0.05
+
+train-i2c: install-dev            ## mode=image_to_cloud RGB-only model: 3,000 rendered RGB-D samples, train from scratch
+	$(BIN)/python -m models.train_i2c --threads 1 --steps 9000 --samples 3000 --nce-weight 1.0 --aux-weight 1.0 \
+	  --val-every 1500 --ckpt-every 250
+
+export-i2c: install-dev           ## i2c checkpoint -> artifacts/diffreg-i2c-0.1.0
+	$(BIN)/python export/export_i2c.py --checkpoint models/checkpoints/diffreg-i2c-0.1.0.pt --out artifacts/diffreg-i2c-0.1.0
 
 export: install-dev               ## checkpoint -> ONNX graphs + manifest (with parity check) + calibration
 	$(BIN)/python export/export_onnx.py --checkpoint $(CKPT) --out $(MODEL) \

@@ -115,6 +115,37 @@ def parity(module: torch.nn.Module, path: Path, make_args: Any, names: tuple[str
     return worst
 
 
+def build_manifest(cfg: Any, source: str, entries: dict[str, Any]) -> dict[str, Any]:
+    """The manifest of any variant's export: config, DDIM schedule arrays, graph entries (hash, I/O, parity)."""
+    d = cfg.diffusion
+    return {
+        "format_version": FORMAT_VERSION,
+        "model_name": cfg.model_name,
+        "version": cfg.version,
+        "variant": cfg.variant,
+        "git_commit": git_commit(),
+        "exported_at": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "source_checkpoint": source,
+        "config": cfg.to_dict(),
+        "schedule": {
+            "num_train_timesteps": d.num_train_timesteps,
+            "timestep_spacing": "linspace_int_descending",
+            "alpha_bar": alpha_bar_schedule(d.num_train_timesteps, d.beta_schedule, d.cosine_s).tolist(),
+            "timesteps": inference_timesteps(d.num_inference_steps, d.num_train_timesteps).tolist(),
+        },
+        "graphs": entries,
+    }
+
+
+def publish(stage: Path, out: Path, manifest: dict[str, Any]) -> dict[str, Any]:
+    """Write the manifest into the staging folder, then let it replace ``out``: -> manifest."""
+    (stage / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n")
+    if out.exists():
+        shutil.rmtree(out)
+    stage.replace(out)
+    return manifest
+
+
 def export(model: DiffReg, cfg: DiffRegConfig, out: Path, source: str) -> dict[str, Any]:
     """Export both graphs and the manifest into ``out`` (atomically replaced): -> manifest dict."""
     model.eval()
@@ -138,48 +169,27 @@ def export(model: DiffReg, cfg: DiffRegConfig, out: Path, source: str) -> dict[s
             print(f"{name}.onnx: parity max abs diff {diff:.2e} over (N, M) in {PARITY_SIZES}")
             entries[name] = {"file": path.name, "sha256": sha256(path), "opset": OPSET, **io,
                              "parity_max_abs_diff": diff}
-        d = cfg.diffusion
-        manifest = {
-            "format_version": FORMAT_VERSION,
-            "model_name": cfg.model_name,
-            "version": cfg.version,
-            "variant": cfg.variant,
-            "git_commit": git_commit(),
-            "exported_at": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-            "source_checkpoint": source,
-            "config": cfg.to_dict(),
-            "schedule": {
-                "num_train_timesteps": d.num_train_timesteps,
-                "timestep_spacing": "linspace_int_descending",
-                "alpha_bar": alpha_bar_schedule(d.num_train_timesteps, d.beta_schedule, d.cosine_s).tolist(),
-                "timesteps": inference_timesteps(d.num_inference_steps, d.num_train_timesteps).tolist(),
-            },
-            "graphs": entries,
-        }
-        (stage / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n")
-        if out.exists():
-            shutil.rmtree(out)
-        stage.replace(out)
-        return manifest
+        return publish(stage, out, build_manifest(cfg, source, entries))
     finally:
         if stage.exists():
             shutil.rmtree(stage)
 
 
-def apply_overrides(cfg: DiffRegConfig, items: list[str]) -> DiffRegConfig:
-    """``pose.key=value`` and ``diffusion.num_inference_steps=S`` overrides: values the service reads, never
-    baked into the graphs (the default DDIM schedule is written to the manifest from S)."""
+def apply_overrides(cfg: Any, items: list[str]) -> Any:
+    """``pose.key=value``, ``flow.key=value`` and ``diffusion.num_inference_steps=S`` overrides: values the
+    service reads, never baked into the graphs (the default DDIM schedule is written to the manifest from S).
+    Works for every variant's config class (it is rebuilt with ``type(cfg).from_dict``)."""
     d = cfg.to_dict()
     for item in items:
         key, _, value = item.partition("=")
         section, _, name = key.partition(".")
-        ok = (section in ("pose", "flow") and name in d[section]) or \
+        ok = (section in ("pose", "flow") and name in d.get(section, {})) or \
             (section, name) == ("diffusion", "num_inference_steps")
         if not ok:
             raise SystemExit(f"--set {item!r}: only diffusion.num_inference_steps, pose.<key> with key in "
-                             f"{sorted(d['pose'])} or flow.<key> with key in {sorted(d['flow'])}")
+                             f"{sorted(d['pose'])} or flow.<key> with key in {sorted(d.get('flow', {}))}")
         d[section][name] = type(d[section][name])(value)
-    return DiffRegConfig.from_dict(d)
+    return type(cfg).from_dict(d)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -193,25 +203,34 @@ def main(argv: list[str] | None = None) -> None:
                     help="override a service-side parameter (no effect on the graphs), e.g. pose.ransac_iterations=50000 "
                          "or diffusion.num_inference_steps=1 (the default DDIM steps)")
     args = ap.parse_args(argv)
-    if args.tiny_random:
-        torch.manual_seed(0)
+
+    def tiny() -> DiffRegConfig:
         cfg = tiny_config()
         if args.variant == "nonrigid":
-            nr = nonrigid_config()
+            nr = nonrigid_config().to_dict()
             cfg = DiffRegConfig.from_dict({**cfg.to_dict(), "model_name": "diffreg-nonrigid-tiny", "variant": "nonrigid",
-                                           "preprocess": nr.to_dict()["preprocess"],
-                                           "matching": nr.to_dict()["matching"], "pose": nr.to_dict()["pose"]})
-        model, source = DiffReg(cfg), "random-init(seed=0)"
+                                           "preprocess": nr["preprocess"], "matching": nr["matching"], "pose": nr["pose"]})
+        return cfg
+
+    from models.train import load_model
+    run_cli(ap, args, tiny, DiffReg, load_model, export)
+
+
+def run_cli(ap: argparse.ArgumentParser, args: argparse.Namespace, tiny: Any, model_cls: Any, load: Any,
+            export_fn: Any) -> None:
+    """The rest of every variant's export CLI: random-init tiny model or checkpoint, overrides, export."""
+    if args.tiny_random:
+        torch.manual_seed(0)
+        cfg = tiny()
+        model, source = model_cls(cfg), "random-init(seed=0)"
     elif args.checkpoint:
-        from models.train import load_model
-        model, cfg = load_model(args.checkpoint)
+        model, cfg = load(args.checkpoint)
         source = args.checkpoint.name
     else:
         ap.error("give --checkpoint or --tiny-random")
     cfg = apply_overrides(cfg, args.set)
-    m = export(model, cfg, args.out, source)
+    m = export_fn(model, cfg, args.out, source)
     print(f"wrote {args.out}: {', '.join(g['file'] for g in m['graphs'].values())}, manifest.json")
-
 
 if __name__ == "__main__":
     main()

@@ -87,8 +87,31 @@ class FlowConfig:
     consistency: bool = True           # drop correspondences their neighbours disagree with (service.pipeline.nonrigid)
 
 
+class NestedConfig:
+    """to_dict / from_dict for a top-level config made of section dataclasses (every variant's config)."""
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready nested dict (tuples become lists)."""
+        return _jsonable(dataclasses.asdict(self))  # type: ignore[call-overload]
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Any:
+        """Inverse of ``to_dict``; unknown keys are an error, missing keys take defaults. A section's class is
+        that of its default (``default_factory``)."""
+        fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+        extra = set(d) - set(fields)
+        if extra:
+            raise ValueError(f"unknown config keys: {sorted(extra)}")
+        kw: dict[str, Any] = {}
+        for k, v in d.items():
+            factory = fields[k].default_factory
+            default = factory() if factory is not dataclasses.MISSING else None
+            kw[k] = _build(type(default), v) if dataclasses.is_dataclass(default) else v
+        return cls(**kw)
+
+
 @dataclass(frozen=True)
-class DiffRegConfig:
+class DiffRegConfig(NestedConfig):
     model_name: str = "diffreg-pc2pc"
     version: str = "0.2.0"
     variant: Literal["pc2pc", "nonrigid"] = "pc2pc"
@@ -99,36 +122,6 @@ class DiffRegConfig:
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
     pose: PoseConfig = field(default_factory=PoseConfig)
     flow: FlowConfig = field(default_factory=FlowConfig)
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-ready nested dict (tuples become lists)."""
-        return _jsonable(dataclasses.asdict(self))
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "DiffRegConfig":
-        """Inverse of ``to_dict``; unknown keys are an error, missing keys take defaults."""
-        kw: dict[str, Any] = {}
-        for f in dataclasses.fields(cls):
-            if f.name not in d:
-                continue
-            v = d[f.name]
-            sub = _SUB.get(f.name)
-            kw[f.name] = _build(sub, v) if sub else v
-        extra = set(d) - {f.name for f in dataclasses.fields(cls)}
-        if extra:
-            raise ValueError(f"unknown config keys: {sorted(extra)}")
-        return cls(**kw)
-
-
-_SUB = {
-    "preprocess": PreprocessConfig,
-    "backbone": BackboneConfig,
-    "denoiser": DenoiserConfig,
-    "matching": MatchingConfig,
-    "diffusion": DiffusionConfig,
-    "pose": PoseConfig,
-    "flow": FlowConfig,
-}
 
 
 def _build(cls: type, d: dict[str, Any]) -> Any:
@@ -182,4 +175,97 @@ def nonrigid_config() -> DiffRegConfig:
         denoiser=DenoiserConfig(rope_voxel=DenoiserConfig().rope_voxel * k),
         matching=MatchingConfig(noise="deformable"),
         pose=PoseConfig(inlier_threshold=0.04, icp_max_distance=0.02),
+    )
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Image-to-cloud (2D-3D) model, issue #5: its own top-level config (variant "i2c"). New classes only; the
+# rigid / non-rigid classes above are reused unchanged (PreprocessConfig for the cloud, BackboneConfig for
+# the warm-started point encoder, DiffusionConfig).
+# ---------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ImageBackboneConfig:
+    """From-scratch CNN + FPN: RGB (1, 3, H, W) in [0, 1] -> stride-``stride`` patch features (P, feat_dim)."""
+
+    width: int = 160                   # training resolution (4:3, multiples of stride); graphs take any H, W
+    height: int = 120
+    stride: int = 8                    # patch = stride x stride pixels; P = (H / stride) (W / stride)
+    channels: tuple[int, ...] = (32, 64, 96, 128)   # stages at 1/2, 1/4, 1/8, 1/16
+    mean: tuple[float, ...] = (0.485, 0.456, 0.406)  # input normalisation, inside the graph
+    std: tuple[float, ...] = (0.229, 0.224, 0.225)
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    """Cross-modal transformer of the backbone graph: "self" = image self-attention (2-D RoPE on patch
+    pixels) + cloud geometric self-attention (rotation-invariant, warm-started from the rigid backbone);
+    "cross" = image <- cloud, then cloud <- updated image (no positional code: no shared frame)."""
+
+    blocks: tuple[str, ...] = ("self", "cross", "self", "cross")
+    num_heads: int = 4
+    rope_pixel: float = 1.0            # 2-D rotary PE unit, in patch strides
+
+
+@dataclass(frozen=True)
+class I2CDenoiserConfig:
+    feat_dim: int = 96
+    num_heads: int = 4
+    blocks: tuple[str, ...] = ("self", "cross", "self", "cross")
+    rope_voxel: float = 0.08           # m, 3-D rotary PE grid (as the rigid model)
+    rope_pixel: float = 1.0            # patch strides, 2-D rotary PE unit
+    time_embed_dim: int = 32
+    locality_sigma: float = 0.25       # m, scale of the hypothesis-distance attention / logit bias
+    pixel_sigma: float = 2.0           # patch strides, same on the image side
+    readoff_max_scale: float = 1000.0  # cap of the posterior scale sqrt(a) / (1 - a) of the x_t read-off
+
+
+@dataclass(frozen=True)
+class I2CMatchingConfig:
+    sinkhorn_iterations: int = 3       # official value
+    init_bin_score: float = 1.0
+    noise: Literal["gaussian"] = "gaussian"   # official 2D-3D RGB-D V2: plain N(0, I), no shift, no sigmoid
+    gt_radius: float = 0.125           # m, GT patch <-> superpoint mutual-NN radius (= the coarse grid)
+
+
+@dataclass(frozen=True)
+class I2CPoseConfig:
+    """PnP-RANSAC on the final plan's patch <-> superpoint correspondences (NumPy, models/train_i2c.py)."""
+
+    min_confidence: float = 0.05       # plan mass of a mutual-max entry to count as a correspondence
+    reprojection_px: float = 8.0       # RANSAC inlier gate in pixels at the training width (one patch)
+    ransac_iterations: int = 2000      # 6-point DLT hypotheses
+    refine_iterations: int = 10        # Gauss-Newton steps on the inliers
+
+
+@dataclass(frozen=True)
+class I2CConfig(NestedConfig):
+    model_name: str = "diffreg-i2c"
+    version: str = "0.1.0"
+    variant: Literal["i2c"] = "i2c"
+    preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)   # cloud: the rigid values
+    point: BackboneConfig = field(default_factory=BackboneConfig)  # encoder + geometric embedding (blocks unused)
+    image: ImageBackboneConfig = field(default_factory=ImageBackboneConfig)
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+    denoiser: I2CDenoiserConfig = field(default_factory=I2CDenoiserConfig)
+    matching: I2CMatchingConfig = field(default_factory=I2CMatchingConfig)
+    diffusion: DiffusionConfig = field(default_factory=lambda: DiffusionConfig(num_inference_steps=10))
+    pose: I2CPoseConfig = field(default_factory=I2CPoseConfig)
+
+
+def i2c_config() -> I2CConfig:
+    """The image-to-cloud model of issue #5 (trained from scratch; point encoder warm-started from pc2pc)."""
+    return I2CConfig()
+
+
+def tiny_i2c_config() -> I2CConfig:
+    """A random-init i2c config small enough for parity tests (d = 24)."""
+    return I2CConfig(
+        model_name="diffreg-i2c-tiny", version="0.0.0",
+        point=BackboneConfig(hidden_dim=16, feat_dim=24, num_heads=2, rel_dim=8),
+        image=ImageBackboneConfig(channels=(8, 12, 16, 24)),
+        fusion=FusionConfig(blocks=("self", "cross"), num_heads=2),
+        denoiser=I2CDenoiserConfig(feat_dim=24, num_heads=2, blocks=("self", "cross"), time_embed_dim=8),
+        diffusion=DiffusionConfig(num_inference_steps=4),
     )

@@ -151,9 +151,9 @@ def evaluate(model: DiffReg, pairs: list[TrainPair], cfg: DiffRegConfig, num_ste
     return {"recall": float(np.mean(ok)), "median_rre": float(np.median(rre)), "median_rte": float(np.median(rte))}
 
 
-def save_checkpoint(path: Path, model: DiffReg, opt: torch.optim.Optimizer, step: int, cfg: DiffRegConfig,
+def save_checkpoint(path: Path, model: nn.Module, opt: torch.optim.Optimizer, step: int, cfg: Any,
                     extra: dict[str, Any]) -> None:
-    """Atomic write: model weights, optimiser, step and the config dict."""
+    """Atomic write: model weights, optimiser, step and the config dict (any variant)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
     torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step,
@@ -161,11 +161,11 @@ def save_checkpoint(path: Path, model: DiffReg, opt: torch.optim.Optimizer, step
     os.replace(tmp, path)
 
 
-def load_model(checkpoint: Path) -> tuple[DiffReg, DiffRegConfig]:
-    """Checkpoint -> (model in eval mode, config)."""
+def load_model(checkpoint: Path, config_cls: Any = DiffRegConfig, model_cls: Any = DiffReg) -> tuple[Any, Any]:
+    """Checkpoint -> (model in eval mode, config); other variants pass their config and model classes."""
     ck = torch.load(checkpoint, map_location="cpu", weights_only=False)
-    cfg = DiffRegConfig.from_dict(ck["config"])
-    model = DiffReg(cfg)
+    cfg = config_cls.from_dict(ck["config"])
+    model = model_cls(cfg)
     model.load_state_dict(ck["model"])
     model.eval()
     return model, cfg
