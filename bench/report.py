@@ -140,6 +140,27 @@ def nonrigid_table(res: dict) -> str:
     return "\n".join(rows)
 
 
+def image_to_cloud_table(res: dict) -> str:
+    rows = ["| split | method | pairs | recall (RMSE < 0.1 m) | median RMSE (m) | median RRE (°) | median RTE (m) | "
+            "inlier ratio | median time (s) |", "|---|---|---|---|---|---|---|---|---|"]
+    for split, methods in res["splits"].items():
+        for m, v in methods.items():
+            if m == "identity":
+                continue
+            rows.append(f"| {split} | {m} | {v['pairs']} | {v['recall'] * 100:.1f} % | {fmt(v['median_rmse_m'], '.3f')} | "
+                        f"{fmt(v['median_rre_deg'], '.2f')} | {fmt(v['median_rte_m'], '.3f')} | "
+                        f"{fmt(v['mean_inlier_ratio'] * 100 if v.get('mean_inlier_ratio') is not None else None, '.1f')} % | "
+                        f"{fmt(v['median_time_s'], '.2f')} |")
+    m = res["meta"]
+    notes = "; ".join(m.get("notes", []))
+    rows += ["", f"`{m['command']}` — rigid model {m['rigid_model']['model_name']} {m['rigid_model']['version']}, "
+             f"RGB-only model {m['i2c_model']['model_name'] + ' ' + m['i2c_model']['version'] if m.get('i2c_model') else 'none'}, "
+             f"{m['image_size'][0]}x{m['image_size'][1]} images, {m['cloud_points']:,}-point synthetic clouds, "
+             f"{m['ort_threads']} ORT thread(s), {m['machine']}. {m['criteria']}. Times: {m['time']}."
+             + (f" Notes: {notes}." if notes else "")]
+    return "\n".join(rows)
+
+
 def reliability_table(res: dict) -> str:
     sys.path.insert(0, str(ROOT / "bench"))
     from reliability import markdown                                       # the bench's own table
@@ -158,7 +179,7 @@ def main() -> None:
     text = readme.read_text()
     for key, fn in (("rigid", rigid_table), ("steps", steps_table), ("scaling", scaling_table),
                     ("trust", trust_table), ("load", load_table), ("reliability", reliability_table),
-                    ("nonrigid", nonrigid_table)):
+                    ("nonrigid", nonrigid_table), ("image_to_cloud", image_to_cloud_table)):
         path = ROOT / "bench" / "results" / f"{key}.json"
         if path.exists():
             text = replace(text, key, fn(json.loads(path.read_text())))
