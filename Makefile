@@ -49,7 +49,7 @@ export-nonrigid: install-dev      ## non-rigid checkpoint -> artifacts/diffreg-n
 	  --out artifacts/diffreg-nonrigid-0.1.0 --set diffusion.num_inference_steps=1 --set flow.match_threshold=0.05
 
 train-i2c: install-dev            ## mode=image_to_cloud RGB-only model: 3,000 rendered RGB-D samples, train from scratch
-	$(BIN)/python -m models.train_i2c --threads 1 --steps 9000 --samples 3000 --nce-weight 1.0 --aux-weight 1.0 \
+	$(BIN)/python -m models.train_i2c --threads 1 --steps 6000 --samples 3000 --nce-weight 1.0 --aux-weight 1.0 \
 	  --val-every 1500 --ckpt-every 250
 
 export-i2c: install-dev           ## i2c checkpoint -> artifacts/diffreg-i2c-0.1.0

@@ -1,6 +1,6 @@
 # diffreg service image: the committed ONNX artifacts + the `service` extra (no torch), non-root.
 # Build from the repository root:  docker build -f docker/Dockerfile -t diffreg:0.2.0 .
-# Another model folder under artifacts/:  --build-arg MODEL=diffreg-pc2pc-X.Y.Z (mode=nonrigid: NONRIGID_MODEL=...)  (the folder is named only here;
+# Another model folder under artifacts/:  --build-arg MODEL=diffreg-pc2pc-X.Y.Z (mode=nonrigid: NONRIGID_MODEL=..., image_to_cloud RGB-only: I2C_MODEL=...)  (the folder is named only here;
 # compose, deploy/k8s and the tests take the path from this ARG or from the image's DIFFREG_MODEL_DIR)
 FROM python:3.11-slim AS build
 WORKDIR /src
@@ -12,12 +12,14 @@ RUN python -m venv /opt/venv && /opt/venv/bin/pip install --no-cache-dir --upgra
 FROM python:3.11-slim
 ARG MODEL=diffreg-pc2pc-0.2.0
 ARG NONRIGID_MODEL=diffreg-nonrigid-0.1.0
+ARG I2C_MODEL=diffreg-i2c-0.1.0
 RUN useradd --system --uid 10001 --home /app diffreg
 WORKDIR /app
 COPY --from=build /opt/venv /opt/venv
 COPY service ./service
 COPY artifacts/${MODEL} ./artifacts/${MODEL}
 COPY artifacts/${NONRIGID_MODEL} ./artifacts/${NONRIGID_MODEL}
+COPY artifacts/${I2C_MODEL} ./artifacts/${I2C_MODEL}
 # COPY keeps the build context's modes: a checkout made under umask 077 would leave the model unreadable to uid 10001.
 # Everything stays root-owned (the service never writes under /app; /tmp is its only scratch space).
 RUN chmod -R a+rX /app/service /app/artifacts
@@ -26,6 +28,7 @@ ENV PATH=/opt/venv/bin:$PATH \
     PYTHONDONTWRITEBYTECODE=1 \
     DIFFREG_MODEL_DIR=/app/artifacts/${MODEL} \
     DIFFREG_NONRIGID_MODEL_DIR=/app/artifacts/${NONRIGID_MODEL} \
+    DIFFREG_I2C_MODEL_DIR=/app/artifacts/${I2C_MODEL} \
     DIFFREG_ORT_THREADS=2
 USER diffreg
 EXPOSE 8000

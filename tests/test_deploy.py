@@ -126,7 +126,7 @@ def test_dockerfile_is_slim_nonroot_and_torch_free():
     args = dict(re.findall(r"^ARG (\w+)=(\S+)$", final, re.M))
     copies = [_expand(line, args).split()[1:] for line in final.splitlines() if line.startswith("COPY ")]
     present = sorted(m.parent.name for m in (ROOT / "artifacts").glob("*/manifest.json"))
-    for env in ("DIFFREG_MODEL_DIR", "DIFFREG_NONRIGID_MODEL_DIR"):
+    for env in ("DIFFREG_MODEL_DIR", "DIFFREG_NONRIGID_MODEL_DIR", "DIFFREG_I2C_MODEL_DIR"):
         model = dockerfile_model(env)
         assert [f"artifacts/{model}", f"./artifacts/{model}"] in copies, f"the image copies the model {env} names"
         if present:
