@@ -129,6 +129,18 @@ def _input_index(ci: CloudInputs, sp_idx: NDArray[np.float64], tree: cKDTree) ->
     return ci.points_f_index[np.asarray(j, dtype=np.int64)]
 
 
+def prepare_checked(points: NDArray[np.float64], pre: dict[str, Any], field_name: str) -> CloudInputs:
+    """``prepare_cloud`` (re-centred metres) that refuses, with a 422 naming ``field_name``, a cloud too small
+    to hold MIN_SUPERPOINTS superpoints (usually millimetres sent as metres). Every mode's first step."""
+    ci = prepare_cloud(points, pre)
+    if len(ci.points_c) < MIN_SUPERPOINTS:
+        ext = np.ptp(points, axis=0)
+        raise BadInput(f"{field_name}: only {len(ci.points_c)} superpoints at the {pre['coarse_voxel']} m grid "
+                       f"(cloud extent {ext.round(3).tolist()} m); need {MIN_SUPERPOINTS}. "
+                       "Is the cloud in metres?", field=field_name)
+    return ci
+
+
 class RegistrationPipeline:
     """Loaded once per process (the lifespan); ``register`` is thread-safe (ORT sessions are)."""
 
@@ -153,13 +165,7 @@ class RegistrationPipeline:
         pre = dict(self.config["preprocess"])
         if voxel_size is not None:
             pre["voxel_size"] = voxel_size
-        ci = prepare_cloud(points, pre)
-        if len(ci.points_c) < MIN_SUPERPOINTS:
-            ext = np.ptp(points, axis=0)
-            raise BadInput(f"{field_name}: only {len(ci.points_c)} superpoints at the {pre['coarse_voxel']} m grid "
-                           f"(cloud extent {ext.round(3).tolist()} m); need {MIN_SUPERPOINTS}. "
-                           "Is the cloud in metres?", field=field_name)
-        return ci
+        return prepare_checked(points, pre, field_name)
 
     def register(self, source: NDArray[np.floating], target: NDArray[np.floating], *, num_steps: int | None = None,
                  seed: int = 0, voxel_size: float | None = None, refine: bool = True, num_hypotheses: int = DEFAULT_HYPOTHESES,

@@ -35,12 +35,13 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from service.errors import BadInput, ModelContractError
-from service.pipeline import DEFAULT_HYPOTHESES, MIN_SUPERPOINTS, Progress, RegistrationPipeline, _input_index
-from service.pipeline.ddim import DdimSchedule, ddim_step, initial_noise
+from service.pipeline import DEFAULT_HYPOTHESES, Progress, RegistrationPipeline, _input_index, prepare_checked
+from service.pipeline.ddim import DdimSchedule
+from service.pipeline.sampler import sample
 from service.pipeline.images import Intrinsics
 from service.pipeline.manifest import ModelManifest
 from service.pipeline.pose import make_transform
-from service.pipeline.preprocess import CloudInputs, prepare_cloud
+from service.pipeline.preprocess import CloudInputs
 
 log = logging.getLogger("diffreg")
 F64 = NDArray[np.float64]
@@ -212,9 +213,7 @@ class I2CModel:
     """The learned RGB-only model (variant "i2c"): manifest + two contract-checked graphs."""
 
     def __init__(self, manifest: ModelManifest, threads: int) -> None:
-        if manifest.data.get("variant") != "i2c":
-            raise ModelContractError(f"{manifest.path}: variant {manifest.data.get('variant')!r}, expected 'i2c'")
-        self.manifest = manifest
+        self.manifest = manifest.require_variant("i2c")
         self.config = manifest.config
         self.backbone = manifest.open_graph("backbone", threads)
         self.denoiser = manifest.open_graph("denoiser", threads)
@@ -262,18 +261,14 @@ class I2CModel:
         feats = {"img_feats": bb["img_feats"], "cloud_feats": bb["cloud_feats"], "img_pixels": pixels,
                  "cloud_points_c": ci.points_c}
         shape = (len(pixels), len(ci.points_c))
-        t_dtype = self.denoiser.dtype("t")
         total = num_hypotheses * schedule.num_steps
         out = []
         t0 = time.perf_counter()
         for k in range(num_hypotheses):
-            x_t = initial_noise(self.noise, np.random.default_rng([seed, k]), shape, 1.0)
-            x0 = x_t
-            for i, t in enumerate(schedule.timesteps[:-1]):
-                tick("denoise", k * schedule.num_steps + i, total)
-                x0 = self.denoiser.run(x_t=x_t, t=np.array([t], dtype=t_dtype), **feats)["x0_pred"]
-                x_t = ddim_step(schedule, i, x_t, x0).astype(np.float32)
-            out.append(x0)
+            tick("denoise", k * schedule.num_steps, total)
+            res = sample(self.denoiser, schedule, feats, shape, np.random.default_rng([seed, k]), 1.0,
+                         lambda i, n, k=k: tick("denoise", k * n + i, total), noise=self.noise)
+            out.append(res.x0_pred)
         ms["denoise"] = round((time.perf_counter() - t0) * 1000.0, 2)
         return out, schedule.num_steps, ms
 
@@ -374,12 +369,7 @@ class ImageToCloudPipeline:
         tick("preprocess", 0, 1)
         t0 = time.perf_counter()
         c = cloud.mean(0)                                                  # re-centre before float32 work
-        ci = prepare_cloud(cloud - c, m.config["preprocess"])
-        if len(ci.points_c) < MIN_SUPERPOINTS:
-            raise BadInput(f"cloud: only {len(ci.points_c)} superpoints at the "
-                           f"{m.config['preprocess']['coarse_voxel']} m grid (extent "
-                           f"{np.ptp(cloud, axis=0).round(3).tolist()} m); need {MIN_SUPERPOINTS}. Is it in metres?",
-                           field="cloud")
+        ci = prepare_checked(cloud - c, m.config["preprocess"], "cloud")
         iw, ih = m.input_size(w, h)
         small = image if (iw, ih) == (w, h) else \
             np.asarray(Image.fromarray(image).resize((iw, ih), Image.Resampling.BILINEAR), dtype=np.uint8)

@@ -31,6 +31,12 @@ class ModelManifest:
     def version(self) -> str:
         return str(self.data["version"])
 
+    def require_variant(self, variant: str) -> "ModelManifest":
+        """This manifest, or ModelContractError when it is another variant's (a mode given the wrong folder)."""
+        if self.data.get("variant") != variant:
+            raise ModelContractError(f"{self.path}: variant {self.data.get('variant')!r}, expected {variant!r}")
+        return self
+
     def info(self) -> dict[str, Any]:
         """What /models shows about this model."""
         d = self.data

@@ -10,7 +10,6 @@ the best-fit rigid part, so the flow is defined everywhere; ``flow_support`` say
 """
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -19,12 +18,11 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from service.errors import ModelContractError
-from service.pipeline import MIN_SUPERPOINTS, Progress, _input_index, _Timer, backbone_feed
+from service.pipeline import Progress, _input_index, _Timer, backbone_feed, prepare_checked
 from service.pipeline.ddim import DdimSchedule
 from service.pipeline.manifest import ModelManifest
 from service.pipeline.pose import apply_transform, extract_correspondences, make_transform, ransac_rigid
-from service.pipeline.preprocess import CloudInputs, prepare_cloud
+from service.pipeline.preprocess import CloudInputs
 from service.pipeline.sampler import sample
 
 F64 = NDArray[np.float64]
@@ -97,9 +95,7 @@ class NonRigidPipeline:
     """Loaded once per process; ``register`` is thread-safe (ORT sessions are)."""
 
     def __init__(self, manifest: ModelManifest, threads: int) -> None:
-        if manifest.data.get("variant") != "nonrigid":
-            raise ModelContractError(f"{manifest.path}: variant {manifest.data.get('variant')!r}, expected 'nonrigid'")
-        self.manifest = manifest
+        self.manifest = manifest.require_variant("nonrigid")
         self.config = manifest.config
         self.flow_cfg = {**FLOW_DEFAULTS, **self.config.get("flow", {})}
         self.backbone = manifest.open_graph("backbone", threads)
@@ -108,16 +104,6 @@ class NonRigidPipeline:
     @classmethod
     def load(cls, model_dir: Path | str, threads: int = 2) -> "NonRigidPipeline":
         return cls(ModelManifest.load(Path(model_dir)), threads)
-
-    def _prepare(self, points: F64, field_name: str) -> CloudInputs:
-        from service.errors import BadInput
-        ci = prepare_cloud(points, self.config["preprocess"])
-        if len(ci.points_c) < MIN_SUPERPOINTS:
-            ext = np.ptp(points, axis=0)
-            raise BadInput(f"{field_name}: only {len(ci.points_c)} superpoints at the "
-                           f"{self.config['preprocess']['coarse_voxel']} m grid (cloud extent {ext.round(3).tolist()} m); "
-                           f"need {MIN_SUPERPOINTS}. Is the cloud in metres?", field=field_name)
-        return ci
 
     def plan(self, src: CloudInputs, ref: CloudInputs, num_steps: int | None, seed: int,
              tick: Progress, timer: _Timer) -> tuple[NDArray[np.float32], int]:
@@ -145,8 +131,8 @@ class NonRigidPipeline:
         src64, ref64 = np.asarray(source, np.float64), np.asarray(target, np.float64)
         c_src, c_ref = src64.mean(0), ref64.mean(0)
         with timer("preprocess"):
-            src = self._prepare(src64 - c_src, "source")
-            ref = self._prepare(ref64 - c_ref, "target")
+            src = prepare_checked(src64 - c_src, self.config["preprocess"], "source")
+            ref = prepare_checked(ref64 - c_ref, self.config["preprocess"], "target")
         x0, steps = self.plan(src, ref, num_steps, seed, tick, timer)
         thr = float(self.flow_cfg["match_threshold"] if match_threshold is None else match_threshold)
         tick("flow", 0, 1)

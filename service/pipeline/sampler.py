@@ -14,7 +14,7 @@ from service.pipeline.graphs import OrtGraph
 @dataclass(frozen=True)
 class SampleResult:
     x0_pred: NDArray[np.float32]            # (N, M) last prediction of E_0 (a Sinkhorn plan)
-    warps: list[NDArray[np.float32]]        # per step, the pose g_theta read off x_t (4, 4)
+    warps: list[NDArray[np.float32]]        # per step, the pose g_theta read off x_t (4, 4); [] without one
 
 
 def sample(denoiser: OrtGraph, schedule: DdimSchedule, feats: dict[str, NDArray[np.float32]],
@@ -29,7 +29,8 @@ def sample(denoiser: OrtGraph, schedule: DdimSchedule, feats: dict[str, NDArray[
     for i, t in enumerate(schedule.timesteps[:-1]):
         out = denoiser.run(x_t=x_t, t=np.array([t], dtype=t_dtype), **feats)
         x0_pred = out["x0_pred"]
-        warps.append(out["warp_src_to_ref"])
+        if "warp_src_to_ref" in out:                 # 3-D variants; the image-to-cloud denoiser has no warp
+            warps.append(out["warp_src_to_ref"])
         x_t = ddim_step(schedule, i, x_t, x0_pred).astype(np.float32)
         if on_step is not None:
             on_step(i + 1, schedule.num_steps)
