@@ -15,7 +15,7 @@ import os
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Callable, Iterable
 
 import numpy as np
 from tqdm import tqdm
@@ -25,6 +25,29 @@ from models.data.synthetic import make_scene_fragments, pair_overlap, random_rot
 from service.pipeline.preprocess import CloudInputs, mutual_nn_matches, prepare_cloud
 
 NUM_FRAGMENTS = 8
+
+
+def save_npz(out: Path, arrays: dict[str, np.ndarray]) -> Path:
+    """Atomic ``np.savez``: a half-written cache file never has the final name. -> out."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(".tmp.npz")
+    np.savez(tmp, **arrays)
+    os.replace(tmp, out)
+    return out
+
+
+def run_jobs(fn: Callable[[Any], Any], jobs: list[Any], workers: int, desc: str, unit: str,
+             chunksize: int = 1) -> None:
+    """``fn`` over ``jobs`` with a progress bar and ETA: in this process with one worker, else a process pool."""
+    if not jobs:
+        return
+    if workers <= 1:
+        for job in tqdm(jobs, desc=f"generating {desc}", unit=unit):
+            fn(job)
+        return
+    with ProcessPoolExecutor(max_workers=workers) as ex:
+        for _ in tqdm(ex.map(fn, jobs, chunksize=chunksize), total=len(jobs), desc=f"generating {desc}", unit=unit):
+            pass
 
 
 def _scene_file(cache_dir: Path, seed: int) -> Path:
@@ -63,11 +86,7 @@ def build_scene(seed: int, pre: dict[str, Any], cache_dir: Path, keep_fine: bool
         del arrays[f"raw{f_i}"]
     arrays["pairs"] = np.array(pairs, dtype=np.float64).reshape(-1, 3)
     arrays["num_fragments"] = np.array(len(frags))
-    cache_dir.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(".tmp.npz")
-    np.savez(tmp, **arrays)
-    os.replace(tmp, out)
-    return out
+    return save_npz(out, arrays)
 
 
 def _build_one(args: tuple[int, dict[str, Any], str, bool]) -> str:
@@ -81,11 +100,7 @@ def build_cache(seeds: Iterable[int], pre: PreprocessConfig, cache_dir: Path, wo
     seeds = list(seeds)
     pre_d = dataclasses.asdict(pre)
     jobs = [(s, pre_d, str(cache_dir), keep_fine) for s in seeds]
-    todo = [j for j in jobs if not _scene_file(cache_dir, j[0]).exists()]
-    if todo:
-        with ProcessPoolExecutor(max_workers=workers) as ex:
-            for _ in tqdm(ex.map(_build_one, todo), total=len(todo), desc=f"generating {desc}", unit="scene"):
-                pass
+    run_jobs(_build_one, [j for j in jobs if not _scene_file(cache_dir, j[0]).exists()], workers, desc, "scene")
     return [_scene_file(cache_dir, s) for s in seeds]
 
 

@@ -10,17 +10,14 @@ target's state against the target superpoints.
 from __future__ import annotations
 
 import dataclasses
-import os
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any, Iterable
 
 import numpy as np
 from scipy.spatial import cKDTree
-from tqdm import tqdm
 
 from models.config import PreprocessConfig
-from models.data.dataset import PairSampler, TrainPair, _rotated
+from models.data.dataset import PairSampler, TrainPair, _rotated, run_jobs, save_npz
 from models.data.deforming import fragment_pair, make_deform_fragments
 from models.data.synthetic import random_rotation
 from service.pipeline.pose import weighted_procrustes
@@ -71,11 +68,7 @@ def build_sequence(seed: int, pre: dict[str, Any], cache_dir: Path) -> Path:
                     pairs.append((i, j, ov))
     arrays["pairs"] = np.array(pairs, dtype=np.float64).reshape(-1, 3)
     arrays["num_fragments"] = np.array(len(frags))
-    cache_dir.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(".tmp.npz")
-    np.savez(tmp, **arrays)
-    os.replace(tmp, out)
-    return out
+    return save_npz(out, arrays)
 
 
 def _build_one(args: tuple[int, dict[str, Any], str]) -> str:
@@ -87,10 +80,7 @@ def build_deform_cache(seeds: Iterable[int], pre: PreprocessConfig, cache_dir: P
     seeds = list(seeds)
     pre_d = dataclasses.asdict(pre)
     todo = [(s, pre_d, str(cache_dir)) for s in seeds if not _seq_file(cache_dir, s).exists()]
-    if todo:
-        with ProcessPoolExecutor(max_workers=workers) as ex:
-            for _ in tqdm(ex.map(_build_one, todo), total=len(todo), desc=f"generating {desc}", unit="seq"):
-                pass
+    run_jobs(_build_one, todo, workers, desc, "seq")
     return [_seq_file(cache_dir, s) for s in seeds]
 
 

@@ -21,16 +21,14 @@ suits the Sinkhorn plan with dustbins, whose rows and columns each carry at most
 from __future__ import annotations
 
 import dataclasses
-import os
 import warnings
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable
 
 import numpy as np
-from tqdm import tqdm
 
+from models.data.dataset import run_jobs, save_npz
 from models.data.rgbd import make_rgbd_sample
 from models.data.synthetic import random_rotation
 from service.pipeline.preprocess import CloudInputs, mutual_nn_matches, prepare_cloud
@@ -106,11 +104,7 @@ def build_sample(seed: int, width: int, height: int, stride: int, radius: float,
               "point_feats": ci.point_feats, "normals_c": ci.normals_c, "metric_points": sub.astype(np.float32),
               "matches": matches, "overlap": np.array(s.overlap), "stride": np.array(stride),
               "radius": np.array(radius)}
-    cache_dir.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(".tmp.npz")
-    np.savez(tmp, **arrays)
-    os.replace(tmp, out)
-    return out
+    return save_npz(out, arrays)
 
 
 def _build_one(args: tuple[Any, ...]) -> str:
@@ -124,15 +118,7 @@ def build_cache(seeds: Iterable[int], width: int, height: int, stride: int, radi
     pre_d = dataclasses.asdict(pre) if dataclasses.is_dataclass(pre) else dict(pre)
     todo = [(s, width, height, stride, radius, pre_d, cloud_views, str(cache_dir)) for s in seeds
             if not _sample_file(cache_dir, s).exists()]
-    if todo:
-        if workers <= 1:
-            for job in tqdm(todo, desc=f"generating {desc}", unit="sample"):
-                _build_one(job)
-        else:
-            with ProcessPoolExecutor(max_workers=workers) as ex:
-                for _ in tqdm(ex.map(_build_one, todo, chunksize=4), total=len(todo), desc=f"generating {desc}",
-                              unit="sample"):
-                    pass
+    run_jobs(_build_one, todo, workers, desc, "sample", chunksize=4)
     return [_sample_file(cache_dir, s) for s in seeds]
 
 
