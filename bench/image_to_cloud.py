@@ -54,6 +54,8 @@ os.environ.setdefault("OMP_NUM_THREADS", _threads_from_argv())   # Open3D's Open
 import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(ROOT))
+
+from bench.common import machine, pyplot, write_results  # noqa: E402
 sys.path.insert(0, str(ROOT / "bench"))
 
 from rigid import run_open3d  # noqa: E402
@@ -337,7 +339,7 @@ def main() -> None:
         "num_hypotheses": args.hypotheses or "server default", "ort_threads": args.threads,
         "omp_num_threads": os.environ.get("OMP_NUM_THREADS"), "image_size": [args.width, args.height],
         "cloud_points": args.cloud_points,
-        "machine": f"{platform.machine()}, {os.cpu_count()} cpus", "python": platform.python_version(),
+        "machine": machine(), "python": platform.python_version(),
         "load_average_at_end": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
         "command": "python bench/image_to_cloud.py " + " ".join(sys.argv[1:]),
         "criteria": f"recall: RMSE < {RMSE_MAX} m over the cloud points (est vs GT camera frame); inlier: pixel "
@@ -346,19 +348,12 @@ def main() -> None:
                 "back-projection + FPFH + RANSAC (+ ICP) in process, no decoding",
         "notes": notes}
     client.__exit__(None, None, None)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(results, indent=1) + "\n")
-    plot(results, args.out.with_suffix(".png"))
-    print(f"wrote {args.out} and {args.out.with_suffix('.png')}")
+    write_results(results, args.out, plot)
 
 
 def plot(results: dict[str, Any], path: Path) -> None:
-    try:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        print("matplotlib missing: no plot")
+    plt = pyplot()
+    if plt is None:
         return
     splits = list(results["splits"])
     methods = list(next(iter(results["splits"].values())))

@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import socket
 import subprocess
 import sys
@@ -28,6 +27,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from bench.common import machine  # noqa: E402
 
 
 def free_port() -> int:
@@ -166,7 +167,7 @@ def main() -> None:
                   "max_concurrency": args.concurrency, "max_queue": args.queue, "ort_threads": args.threads,
                   "client_backoff_s": args.backoff,
                   "requests_answered": len(ok_lat), "wall_s": round(wall, 1),
-                  "machine": f"{platform.machine()}, {os.cpu_count()} cpus",
+                  "machine": machine(),
                   "command": "python bench/load.py " + " ".join(sys.argv[1:])},
         "status_counts": codes,
         "admitted_latency_s": {"p50": p50, "p90": pct(ok_lat, 90), "p99": p99, "max": max(ok_lat) if ok_lat else None},

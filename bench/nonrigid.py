@@ -40,6 +40,8 @@ from scipy.spatial import cKDTree
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench.common import machine, pyplot, write_results  # noqa: E402
+
 from bench.rigid import fpfh_features, mutual_feature_nn  # noqa: E402
 from models.data.deforming import MATCH_SPLITS, TEST_SEEDS, DeformPair, pairs_in_range  # noqa: E402
 from service.pipeline.nonrigid import NonRigidPipeline, interpolate_flow  # noqa: E402
@@ -220,23 +222,16 @@ def main() -> None:
     info = pipe.info()
     results["meta"] = {"model": info["model_name"], "version": info["version"], "steps": args.steps,
                        "ort_threads": args.threads, "match_threshold": pipe.flow_cfg["match_threshold"],
-                       "machine": f"{platform.machine()}, {__import__('os').cpu_count()} cpus",
+                       "machine": machine(),
                        "python": platform.python_version(), "command": "python bench/nonrigid.py " + " ".join(sys.argv[1:]),
                        "criteria": f"IR at {INLIER} m, NFMR at {NFMR_RADIUS} m (anchors within {ANCHOR_MAX} m)"}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(results, indent=1) + "\n")
-    plot(results, args.out.with_suffix(".png"))
-    print(f"wrote {args.out} and {args.out.with_suffix('.png')}")
+    write_results(results, args.out, plot)
 
 
 def plot(results: dict[str, Any], path: Path) -> None:
     """NFMR and AccR against overlap (all pairs of both splits, binned), one line per method."""
-    try:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        print("matplotlib missing: no plot")
+    plt = pyplot()
+    if plt is None:
         return
     entries = [e for split in results["per_pair"].values() for e in split]
     methods = [m for m in entries[0] if isinstance(entries[0][m], dict)]

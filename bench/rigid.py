@@ -28,6 +28,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench.common import machine, pyplot, write_results  # noqa: E402
+
 from models.data.trust_pairs import random_motion  # noqa: E402
 from service.pipeline import DEFAULT_HYPOTHESES, RegistrationPipeline  # noqa: E402
 from service.pipeline.parse import parse_cloud  # noqa: E402
@@ -206,22 +208,15 @@ def main() -> None:
     results["meta"] = {"model": pipe.info()["model_name"], "version": pipe.info()["version"],
                        "num_steps": args.num_steps or pipe.info()["default_num_steps"],
                        "num_hypotheses": args.hypotheses, "ort_threads": args.threads,
-                       "machine": f"{platform.machine()}, {__import__('os').cpu_count()} cpus", "python": platform.python_version(),
+                       "machine": machine(), "python": platform.python_version(),
                        "command": "python bench/rigid.py " + " ".join(sys.argv[1:]),
                        "criteria": f"RRE < {RRE_MAX} deg and RTE < {RTE_MAX} m; inlier at {INLIER_DIST} m"}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(results, indent=1) + "\n")
-    plot(results, args.out.with_suffix(".png"))
-    print(f"wrote {args.out} and {args.out.with_suffix('.png')}")
+    write_results(results, args.out, plot)
 
 
 def plot(results: dict[str, Any], path: Path) -> None:
-    try:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        print("matplotlib missing: no plot")
+    plt = pyplot()
+    if plt is None:
         return
     splits = list(results["splits"])
     methods = list(next(iter(results["splits"].values())))

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import resource
 import subprocess
 import sys
@@ -25,6 +24,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from bench.common import machine  # noqa: E402
 REAL = ROOT.parent / "shared" / "data" / "real" / "3dmatch_redkitchen"
 from service.settings import DEFAULT_MODEL_DIR  # noqa: E402
 
@@ -111,7 +112,7 @@ def main() -> None:
     res = {"rows": rows, "meta": {"command": "python bench/scaling.py " + " ".join(sys.argv[1:]),
                                   "model_dir": str(args.model_dir.relative_to(ROOT) if args.model_dir.is_relative_to(ROOT)
                                                    else args.model_dir),
-                                  "machine": f"{platform.machine()}, {__import__('os').cpu_count()} cpus",
+                                  "machine": machine(),
                                   "ort_threads": args.threads}}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(res, indent=1) + "\n")

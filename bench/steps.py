@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import sys
 from pathlib import Path
 from typing import Any
@@ -19,6 +18,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from bench.common import machine  # noqa: E402
 sys.path.insert(0, str(ROOT / "bench"))
 
 from rigid import REAL, errors, real_pairs, run_diffreg, summarise, synthetic_pairs  # noqa: E402
@@ -63,7 +64,7 @@ def main() -> None:
     info = pipe.info()
     res = {"results": table, "meta": {"model": info["model_name"], "version": info["version"],
                                       "pairs": {k: len(v) for k, v in splits.items()},
-                                      "machine": f"{platform.machine()}, {__import__('os').cpu_count()} cpus",
+                                      "machine": machine(),
                                       "ort_threads": args.threads,
                                       "command": "python bench/steps.py " + " ".join(sys.argv[1:])}}
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,33 @@
+"""What every benchmark script shares: the machine line of its meta, the optional matplotlib, the JSON + PNG."""
+from __future__ import annotations
+
+import json
+import os
+import platform
+from pathlib import Path
+from typing import Any, Callable
+
+
+def machine() -> str:
+    """E.g. 'x86_64, 2 cpus' (the ``meta.machine`` of every results file)."""
+    return f"{platform.machine()}, {os.cpu_count()} cpus"
+
+
+def pyplot() -> Any | None:
+    """matplotlib.pyplot on the Agg backend, or None (with a note) when matplotlib is missing."""
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print("matplotlib missing: no plot")
+        return None
+    return plt
+
+
+def write_results(results: dict[str, Any], out: Path, plot: Callable[[dict[str, Any], Path], None]) -> None:
+    """``out`` (JSON) and, beside it, the plot as ``out`` with a .png suffix."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(results, indent=1) + "\n")
+    plot(results, out.with_suffix(".png"))
+    print(f"wrote {out} and {out.with_suffix('.png')}")
