@@ -69,10 +69,12 @@ bench: install-dev                ## every benchmark -> bench/results/*.json + p
 	$(BIN)/pip install -q -e '.[bench]'
 	$(BIN)/python bench/rigid.py
 	$(BIN)/python bench/steps.py
+	$(BIN)/python bench/steps_diagnosis.py
 	$(BIN)/python bench/scaling.py
 	$(BIN)/python bench/trust.py
 	$(BIN)/python bench/load.py
 	$(BIN)/python bench/nonrigid.py
+	$(BIN)/python bench/image_to_cloud.py
 	$(BIN)/python bench/report.py
 
 clean:

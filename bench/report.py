@@ -161,6 +161,25 @@ def image_to_cloud_table(res: dict) -> str:
     return "\n".join(rows)
 
 
+def steps_diagnosis_table(res: dict, every: int = 5) -> str:
+    """Every ``every``-th DDIM step: is the pose g_theta reads off x_t right, and how good is x0_pred,
+    at inference vs on training inputs."""
+    ts = res["timesteps"]
+    idx = list(range(0, len(ts), every)) + ([len(ts) - 1] if (len(ts) - 1) % every else [])
+    rows = ["| split | t | warp right: inference | warp right: training input | x0_pred inlier ratio: inference "
+            "| x0_pred inlier ratio: training input |", "|---|---|---|---|---|---|"]
+    for split, s in res["splits"].items():
+        for i in idx:
+            rows.append(f"| {split.replace('synthetic_overlap_', 'overlap ').replace('_', '–')} % | {ts[i]} | "
+                        f"{100 * s['share_warp_right_inf'][i]:.0f} % | {100 * s['share_warp_right_train'][i]:.0f} % | "
+                        f"{s['mean_inf_ir'][i]:.3f} | {s['mean_train_ir'][i]:.3f} |")
+    m = res["meta"]
+    rows += ["", f"`{m['command']}` — model {m['model']} {m['version']}, one S = {m['num_steps']} chain per pair, "
+             f"{res['splits'][next(iter(res['splits']))]['pairs']} held-out pairs per split; warp right = RRE < 15° "
+             "and RTE < 0.3 m; inlier = superpoints within 0.1 m under the ground truth."]
+    return "\n".join(rows)
+
+
 def reliability_table(res: dict) -> str:
     sys.path.insert(0, str(ROOT / "bench"))
     from reliability import markdown                                       # the bench's own table
@@ -179,7 +198,8 @@ def main() -> None:
     text = readme.read_text()
     for key, fn in (("rigid", rigid_table), ("steps", steps_table), ("scaling", scaling_table),
                     ("trust", trust_table), ("load", load_table), ("reliability", reliability_table),
-                    ("nonrigid", nonrigid_table), ("image_to_cloud", image_to_cloud_table)):
+                    ("nonrigid", nonrigid_table), ("image_to_cloud", image_to_cloud_table),
+                    ("steps_diagnosis", steps_diagnosis_table)):
         path = ROOT / "bench" / "results" / f"{key}.json"
         if path.exists():
             text = replace(text, key, fn(json.loads(path.read_text())))

@@ -36,9 +36,9 @@ from service.settings import DEFAULT_MODEL_DIR  # noqa: E402
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--model-dir", type=Path, default=DEFAULT_MODEL_DIR, help="default: the service's")
-    ap.add_argument("--pairs", type=int, default=150)
+    ap.add_argument("--pairs", type=int, default=500)
     ap.add_argument("--non-overlap", type=float, default=0.2)
-    ap.add_argument("--seed-offset", type=int, default=500, help="first TEST_SEEDS scene, relative")
+    ap.add_argument("--seed-offset", type=int, default=600, help="first TEST_SEEDS scene, relative")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--no-open3d", action="store_true")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "trust.json")
