@@ -193,17 +193,23 @@ def replace(text: str, key: str, body: str) -> str:
     return pat.sub(lambda m: m.group(1) + body + m.group(2), text)
 
 
-def main() -> None:
-    readme = ROOT / "README.md"
-    text = readme.read_text()
-    for key, fn in (("rigid", rigid_table), ("steps", steps_table), ("scaling", scaling_table),
-                    ("trust", trust_table), ("load", load_table), ("reliability", reliability_table),
-                    ("nonrigid", nonrigid_table), ("image_to_cloud", image_to_cloud_table),
-                    ("steps_diagnosis", steps_diagnosis_table)):
+TABLES = (("rigid", rigid_table), ("steps", steps_table), ("scaling", scaling_table), ("trust", trust_table),
+          ("load", load_table), ("reliability", reliability_table), ("nonrigid", nonrigid_table),
+          ("image_to_cloud", image_to_cloud_table), ("steps_diagnosis", steps_diagnosis_table))
+
+
+def render(text: str) -> str:
+    """README text -> the same text with every table whose results file exists regenerated."""
+    for key, fn in TABLES:
         path = ROOT / "bench" / "results" / f"{key}.json"
         if path.exists():
             text = replace(text, key, fn(json.loads(path.read_text())))
-    readme.write_text(text)
+    return text
+
+
+def main() -> None:
+    readme = ROOT / "README.md"
+    readme.write_text(render(readme.read_text()))
     print(f"updated {readme}")
 
 
