@@ -123,6 +123,14 @@ class HypothesisModel(BaseModel):
     chain: int = Field(..., description="index k of the DDIM chain (its noise is seeded by (seed, k))")
 
 
+class TrustReason(BaseModel):
+    feature: str = Field(..., description="a key of `trust_features`")
+    value: float
+    effect: float = Field(..., description="how much this feature lowers the calibrated logit of `confidence`, "
+                          "against an average calibration answer (< 0)")
+    why: str = Field(..., description="what a bad value of this feature means")
+
+
 class RegisterResponse(BaseModel):
     mode: str = Field("rigid", description="the mode that answered")
     transformation: list[list[float]] = Field(..., description="4x4, maps source points into the target frame",
@@ -150,6 +158,9 @@ class RegisterResponse(BaseModel):
                                      "within 15 deg / 0.3 m of the truth (README: Trust)")
     estimated_overlap: float = Field(..., description="share of the source with target support after alignment")
     trust_features: dict[str, float] = Field(..., description="the inputs of `confidence`")
+    trust_reasons: list[TrustReason] = Field(
+        default_factory=list, description="when `status` is not ok: the features that lower `confidence` most, "
+        "largest first (README: Trust)")
     prior: dict[str, Any] = Field(..., description="constraints used: dof, gravity, init, trust region, and "
                                   "whether the init itself was the best-supported answer")
     step_transformations: list[list[list[float]]] | None = Field(
@@ -249,6 +260,7 @@ def register_response(result: "RegistrationResult", model: dict[str, str], reque
         status=result.status, confidence=None if result.confidence is None else round(result.confidence, 6),
         estimated_overlap=round(result.estimated_overlap, 6),
         trust_features={k: round(v, 6) for k, v in result.trust_features.items()}, prior=result.prior,
+        trust_reasons=result.trust_reasons,
         step_transformations=[t.tolist() for t in result.step_transformations] if return_steps else None,
         timings_ms=result.timings_ms,
         model=model,

@@ -95,6 +95,7 @@ class RegistrationResult:
     estimated_overlap: float                    # share of the source with target support after alignment
     prior: dict[str, Any]                       # the constraints used (Prior.describe)
     timings_ms: dict[str, float] = field(default_factory=dict)
+    trust_reasons: list[dict[str, Any]] = field(default_factory=list)   # why it is not ok (Calibration.reasons)
 
 
 class _Timer:
@@ -275,6 +276,8 @@ class RegistrationPipeline:
             status=self.calibration.status(conf) if self.calibration and conf is not None else None,
             estimated_overlap=fitness,
             timings_ms=timer.ms,
+            trust_reasons=self.calibration.reasons(feats)
+            if self.calibration and conf is not None and self.calibration.status(conf) != "ok" else [],
         )
 
     def info(self) -> dict[str, Any]:

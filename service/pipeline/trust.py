@@ -44,6 +44,20 @@ HULL_POINTS = 2000             # points the hull is built from
 HULL_MARGIN = 0.05             # m: the hull is shrunk by this much (a point on the other's boundary is not inside)
 FREE_SPACE_VOXELS = 4.0        # farther than this many voxels from the other cloud = in its free space
 SHARPNESS_VOXELS = 8.0
+# Why a confidence is low, in words: per feature, its natural direction (+1: higher means a better answer) and
+# what a bad value of it means. Calibration.reasons reports a feature only when the fitted weight has its
+# natural sign: with correlated features a weight can flip (fitness's does), and "fitness is high, so the
+# answer is doubtful" would explain nothing.
+REASONS: dict[str, tuple[int, str]] = {
+    "fitness": (1, "few source points lie on the target after the alignment"),
+    "sharpness": (1, "the aligned surfaces lie a few cm apart instead of on each other"),
+    "support": (1, "the diffusion hypotheses disagree on the pose"),
+    "log_inliers": (1, "few correspondences agree with the pose (RANSAC inliers)"),
+    "log_mutual_inliers": (1, "few of the agreeing correspondences are mutual best matches"),
+    "inlier_extent": (1, "the agreeing correspondences lie on one plane (a floor, a wall), which any two rooms share"),
+    "free_space": (-1, "surfaces of one scan cross space the other scan saw as empty"),
+    "free_space_share": (-1, "surfaces of one scan cross space the other scan saw as empty"),
+}
 
 
 def _apply(transform: F64, points: NDArray[np.floating]) -> F64:
@@ -208,6 +222,30 @@ class Calibration:
     def confidence(self, feats: dict[str, float]) -> float:
         a, c = self.platt
         return float(_sigmoid(np.array([a * self.logit(feats) + c]))[0])
+
+    def contributions(self, feats: dict[str, float]) -> dict[str, float]:
+        """Each feature's share of a * logit (the Platt-scaled logit, without the constant terms): how far it moves
+        this answer's confidence from that of an average calibration answer, in logit units."""
+        x = (np.array([feats[k] for k in self.features]) - np.array(self.mean)) / np.array(self.std)
+        return {k: float(v) for k, v in zip(self.features, self.platt[0] * x * np.array(self.weights))}
+
+    def reasons(self, feats: dict[str, float], top: int = 3, min_effect: float = 0.5) -> list[dict[str, Any]]:
+        """Up to ``top`` features that lower the confidence by more than ``min_effect`` logits, largest first:
+        [{"feature", "value", "effect" (logit, < 0), "why"}]; only features whose weight has its natural sign
+        (see REASONS)."""
+        out = []
+        for k, c in self.contributions(feats).items():
+            sign, why = REASONS.get(k, (0, ""))
+            w = self.weights[self.features.index(k)]
+            if c < -min_effect and sign != 0 and np.sign(w) == sign:
+                out.append({"feature": k, "value": round(float(feats[k]), 6), "effect": round(c, 3), "why": why})
+        out.sort(key=lambda r: r["effect"])
+        seen, unique = set(), []
+        for r in out:                                   # free_space and free_space_share say the same thing
+            if r["why"] not in seen:
+                seen.add(r["why"])
+                unique.append(r)
+        return unique[:top]
 
     def status(self, confidence: float) -> str:
         if confidence >= self.thresholds["ok"]:

@@ -220,3 +220,56 @@ def test_calibration_without_platt_loads_as_plain_logistic(tmp_path):
     back = Calibration.load(tmp_path / "c.json")
     f = feats(rng, True)
     assert back.platt == [1.0, 0.0] and back.confidence(f) == pytest.approx(1 / (1 + np.exp(-back.logit(f))))
+
+
+def hand_calibration(weights: dict[str, float]) -> Calibration:
+    """Standardisation = identity, so a feature's contribution is platt_a * weight * value."""
+    return Calibration(list(FEATURES), [0.0] * len(FEATURES), [1.0] * len(FEATURES),
+                       [weights.get(k, 0.0) for k in FEATURES], 0.0, {"failed": 0.3, "ok": 0.7}, {}, [2.0, 0.0])
+
+
+def test_reasons_name_the_features_that_lower_confidence_largest_first():
+    cal = hand_calibration({"fitness": -0.5, "support": 1.0, "free_space": -1.0, "free_space_share": -1.0,
+                            "sharpness": 1.0})
+    f = {k: 0.0 for k in FEATURES} | {"support": -2.0, "free_space": 1.0, "free_space_share": 0.5, "fitness": 3.0,
+                                      "sharpness": 0.2}
+    assert cal.contributions(f)["support"] == pytest.approx(-4.0)          # platt a * w * z
+    r = cal.reasons(f)
+    assert [x["feature"] for x in r] == ["support", "free_space"]          # fitness: weight against its sense
+    assert r[0]["effect"] == pytest.approx(-4.0) and r[0]["value"] == -2.0 and "disagree" in r[0]["why"]
+    assert all(x["effect"] < -0.5 for x in r)                              # sharpness raises it: not a reason
+    assert cal.reasons(f, top=1) == r[:1]
+    assert cal.reasons({k: 0.0 for k in FEATURES}) == []                   # an average answer: nothing to say
+
+
+def test_reasons_on_the_committed_model_for_two_different_rooms():
+    """A non-overlapping pair (training-range scenes) comes back failed, with reasons; a right answer has none."""
+    from models.data.synthetic import make_scene_fragments
+    from service.pipeline import RegistrationPipeline
+    from tests.conftest import TRAINED
+    if not (TRAINED / "calibration.json").exists():
+        pytest.skip(f"no trained, calibrated artifacts at {TRAINED}")
+    pipe = RegistrationPipeline.load(TRAINED, threads=2)
+    a, b = make_scene_fragments(50_010)[0].points, make_scene_fragments(50_011)[1].points
+    r = pipe.register(a, b)
+    assert r.status == "failed" and r.trust_reasons, (r.status, r.confidence)
+    assert [x["effect"] for x in r.trust_reasons] == sorted(x["effect"] for x in r.trust_reasons)
+    assert {x["feature"] for x in r.trust_reasons} <= set(FEATURES)
+    ok = pipe.register(a, a)
+    assert ok.status == "ok" and ok.trust_reasons == []
+
+
+def test_http_response_carries_the_reasons():
+    """POST /register on the committed model: the same pair's reasons reach the JSON answer."""
+    from models.data.synthetic import make_scene_fragments
+    from tests.conftest import TRAINED, make_client
+    from tests.service.test_api import ply_bytes
+    if not (TRAINED / "calibration.json").exists():
+        pytest.skip(f"no trained, calibrated artifacts at {TRAINED}")
+    a, b = make_scene_fragments(50_010)[0].points, make_scene_fragments(50_011)[1].points
+    for client in make_client(TRAINED, ort_threads=2):
+        r = client.post("/register", files={"source": ("a.ply", ply_bytes(a)), "target": ("b.ply", ply_bytes(b))})
+        assert r.status_code == 200, r.text
+        body = r.json()
+        assert body["status"] == "failed" and body["trust_reasons"]
+        assert set(body["trust_reasons"][0]) == {"feature", "value", "effect", "why"}
