@@ -223,6 +223,8 @@ class ImageToCloudResponse(BaseModel):
                                "absent without a calibration); RGB only: failed when no pose was found")
     confidence: float | None = Field(None, ge=0.0, le=1.0, description="RGB-D: calibrated probability that the "
                                      "3-D registration is right (README: Trust)")
+    trust_reasons: list[TrustReason] = Field(default_factory=list, description="RGB-D, when `status` is not ok: "
+                                             "the features that lower `confidence` most (README: Trust)")
     num_steps: int
     seed: int
     warnings: list[str] = Field(default_factory=list)
@@ -305,6 +307,6 @@ def image_to_cloud_response(result: "ImageToCloudResult", request_id: str,
         fitness=None if result.fitness is None else round(result.fitness, 6),
         inlier_rmse=None if result.inlier_rmse is None else round(result.inlier_rmse, 6),
         status=result.status, confidence=None if result.confidence is None else round(result.confidence, 6),
-        num_steps=result.num_steps, seed=result.seed, warnings=list(warnings), timings_ms=result.timings_ms,
+        trust_reasons=result.trust_reasons, num_steps=result.num_steps, seed=result.seed, warnings=list(warnings), timings_ms=result.timings_ms,
         model=result.model, request_id=request_id,
     ).model_dump(exclude_none=True)

@@ -190,6 +190,7 @@ class ImageToCloudResult:
     status: str | None = None            # RGB-D: the rigid calibration's; RGB only: "failed" without a pose
     confidence: float | None = None
     timings_ms: dict[str, float] = field(default_factory=dict)
+    trust_reasons: list[dict[str, Any]] = field(default_factory=list)   # RGB-D: the rigid answer's
 
 
 def _model_ref(manifest: ModelManifest) -> dict[str, str]:
@@ -355,7 +356,7 @@ class ImageToCloudPipeline:
             num_superpoints={"depth": r.num_superpoints["source"], "cloud": r.num_superpoints["target"]},
             num_depth_points=len(pts), image_size=(w, h), intrinsics=k, model=_model_ref(self.rigid.manifest),
             fitness=r.fitness, inlier_rmse=r.inlier_rmse, status=r.status, confidence=r.confidence,
-            timings_ms=ms)
+            trust_reasons=r.trust_reasons, timings_ms=ms)
 
     # ---------------------------------------------------------------------------------------------- RGB only
     def _rgb(self, image: NDArray[np.uint8], cloud: F64, k: Intrinsics, num_steps: int | None, seed: int,
