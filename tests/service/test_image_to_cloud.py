@@ -344,3 +344,19 @@ def test_trained_rigid_model_finds_the_camera_pose_from_rgbd():
     rmse = float(np.sqrt((diff ** 2).sum(1).mean()))
     assert rmse < 0.1, rmse
     assert r.num_inliers > 10 and r.reprojection_error_px is not None and r.reprojection_error_px < 10
+
+
+def test_rgbd_answer_carries_the_rigid_trust_reasons():
+    """Depth of one synthetic room against the cloud of another: the rigid calibration says not ok, and why."""
+    from models.data.rgbd import TEST_SEEDS, make_rgbd_sample
+    from service.pipeline import RegistrationPipeline
+    if not (TRAINED / "calibration.json").exists():
+        pytest.skip(f"no calibrated model at {TRAINED}")
+    a, b = make_rgbd_sample(TEST_SEEDS[3], 320, 240), make_rgbd_sample(TEST_SEEDS[4], 320, 240)
+    k = Intrinsics(a.K[0, 0], a.K[1, 1], a.K[0, 2], a.K[1, 2])
+    r = ImageToCloudPipeline(RegistrationPipeline.load(TRAINED, threads=1)).register(a.image, b.cloud, k, a.depth,
+                                                                                      1000.0)
+    assert r.status in ("failed", "uncertain") and r.trust_reasons, (r.status, r.confidence)
+    from service.schemas import image_to_cloud_response
+    body = image_to_cloud_response(r, "req")
+    assert body["trust_reasons"] == r.trust_reasons and body["status"] == r.status
