@@ -25,6 +25,21 @@ def pyplot() -> Any | None:
     return plt
 
 
+def recall_bars(ax: Any, results: dict[str, Any]) -> None:
+    """On ``ax``: results["splits"][split][method]["recall"] as grouped bars (%), one group per split."""
+    import numpy as np
+    splits = list(results["splits"])
+    methods = list(next(iter(results["splits"].values())))
+    w = 0.8 / len(methods)
+    for k, m in enumerate(methods):
+        vals = [results["splits"][s][m].get("recall", 0) * 100 for s in splits]
+        ax.bar(np.arange(len(splits)) + k * w, vals, w, label=m)
+    ax.set_xticks(np.arange(len(splits)) + w * (len(methods) - 1) / 2, [s.replace("_", "\n") for s in splits],
+                  fontsize=8)
+    ax.set_ylabel("registration recall (%)")
+    ax.set_ylim(0, 105)
+
+
 def write_results(results: dict[str, Any], out: Path, plot: Callable[[dict[str, Any], Path], None]) -> None:
     """``out`` (JSON) and, beside it, the plot as ``out`` with a .png suffix."""
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -16,7 +16,7 @@ import json
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterable
 
 import numpy as np
 
@@ -24,27 +24,25 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench.common import machine  # noqa: E402
-from models.data.synthetic import TRAIN_SEEDS, make_scene_fragments, sample_pairs  # noqa: E402
-from models.data.trust_pairs import random_motion  # noqa: E402
+from bench.rigid import RRE_MAX, RTE_MAX, errors, synthetic_pairs  # noqa: E402
+from models.data.synthetic import TRAIN_SEEDS  # noqa: E402
 from service.pipeline import RegistrationPipeline  # noqa: E402
-from service.pipeline.pose import apply_transform, rotation_error_deg  # noqa: E402
 
 SPLITS = {"train_range_overlap_10_30": (0.1, 0.3, 60_000), "train_range_overlap_30_100": (0.3, 1.01, 61_000)}
 
 
 def train_range_pairs(count: int, lo: float, hi: float, first: int, rng: np.random.Generator) -> list[dict[str, Any]]:
-    out: list[dict[str, Any]] = []
-    for seed in range(first, TRAIN_SEEDS.stop):
-        if len(out) >= count:
-            break
-        frags = make_scene_fragments(seed)
-        for p in sample_pairs(frags, np.random.default_rng(seed), 3, min_overlap=lo, max_overlap=hi, scene_seed=seed):
-            if len(out) >= count:
-                break
-            m = random_motion(rng)
-            out.append({"src": apply_transform(m, p.src.astype(np.float64)), "ref": p.ref.astype(np.float64),
-                        "gt": p.T_src_to_ref @ np.linalg.inv(m)})
-    return out
+    """bench/rigid.py's pairs, from training-range scenes ``first``.. instead of the held-out ones."""
+    return synthetic_pairs(count, lo, hi, rng, seeds=range(first, TRAIN_SEEDS.stop))
+
+
+def recall(pipe: RegistrationPipeline, pairs: Iterable[dict[str, Any]], num_steps: int) -> float:
+    """Share of ``pairs`` registered (bench/rigid.py's criterion) with the service defaults and ``num_steps``."""
+    ok = []
+    for p in pairs:
+        rre, rte = errors(pipe.register(p["src"], p["ref"], seed=0, num_steps=num_steps).transformation, p["gt"])
+        ok.append(rre < RRE_MAX and rte < RTE_MAX)
+    return float(np.mean(ok))
 
 
 def main() -> None:
@@ -66,13 +64,10 @@ def main() -> None:
                                  "recall": {}}
         for s in args.steps:
             for name, pairs in splits.items():
-                t0, ok = time.time(), []
-                for p in tqdm(pairs, desc=f"{d.name} S={s} {name}", unit="pair"):
-                    r = pipe.register(p["src"], p["ref"], seed=0, num_steps=s)
-                    ok.append(rotation_error_deg(r.transformation[:3, :3], p["gt"][:3, :3]) < 15.0
-                              and float(np.linalg.norm(r.transformation[:3, 3] - p["gt"][:3, 3])) < 0.3)
-                entry["recall"][f"S{s}_{name}"] = float(np.mean(ok))
-                print(f"{d}: S={s} {name}: recall {np.mean(ok):.3f} ({time.time() - t0:.0f} s)", flush=True)
+                t0 = time.time()
+                rec = recall(pipe, tqdm(pairs, desc=f"{d.name} S={s} {name}", unit="pair"), s)
+                entry["recall"][f"S{s}_{name}"] = rec
+                print(f"{d}: S={s} {name}: recall {rec:.3f} ({time.time() - t0:.0f} s)", flush=True)
         models.append(entry)
     res = {"models": models, "meta": {"pairs_per_split": args.pairs_per_split, "steps": args.steps,
                                       "splits": {k: {"overlap": [lo, hi], "first_scene_seed": f}

@@ -26,10 +26,10 @@ sys.path.insert(0, str(ROOT))
 
 import service.pipeline as pipeline_module  # noqa: E402
 from bench.common import machine  # noqa: E402
-from bench.compare_models import SPLITS, train_range_pairs  # noqa: E402
+from bench.compare_models import SPLITS, recall, train_range_pairs  # noqa: E402
 from service.pipeline.ddim import DdimSchedule, ddim_step, initial_noise  # noqa: E402
 from service.pipeline.graphs import OrtGraph  # noqa: E402
-from service.pipeline.pose import apply_transform, extract_correspondences, ransac_rigid, rotation_error_deg  # noqa: E402
+from service.pipeline.pose import apply_transform, extract_correspondences, ransac_rigid  # noqa: E402
 from service.pipeline.sampler import SampleResult  # noqa: E402
 from service.settings import DEFAULT_MODEL_DIR  # noqa: E402
 
@@ -78,17 +78,14 @@ def main() -> None:
     pipeline_module.sample = consensus_sampler(args.sigma, thr, args.ransac_iterations)   # this process only
     rng = np.random.default_rng(11)                                       # the pairs of bench/compare_models.py
     splits = {k: train_range_pairs(args.pairs_per_split, lo, hi, first, rng) for k, (lo, hi, first) in SPLITS.items()}
-    recall: dict[str, Any] = {}
+    recalls: dict[str, Any] = {}
     for s in args.steps:
         for name, pairs in splits.items():
-            t0, ok = time.time(), []
-            for p in pairs:
-                r = pipe.register(p["src"], p["ref"], seed=0, num_steps=s)
-                ok.append(rotation_error_deg(r.transformation[:3, :3], p["gt"][:3, :3]) < 15.0
-                          and float(np.linalg.norm(r.transformation[:3, 3] - p["gt"][:3, 3])) < 0.3)
-            recall[f"S{s}_{name}"] = float(np.mean(ok))
-            print(f"consensus S={s} {name}: recall {np.mean(ok):.3f} ({time.time() - t0:.0f} s)", flush=True)
-    res = {"recall": recall, "meta": {"model": pipe.manifest.data["model_name"], "version": pipe.manifest.version,
+            t0 = time.time()
+            rec = recall(pipe, pairs, s)
+            recalls[f"S{s}_{name}"] = rec
+            print(f"consensus S={s} {name}: recall {rec:.3f} ({time.time() - t0:.0f} s)", flush=True)
+    res = {"recall": recalls, "meta": {"model": pipe.manifest.data["model_name"], "version": pipe.manifest.version,
                                       "sigma_m": args.sigma, "ransac_iterations_per_step": args.ransac_iterations,
                                       "pairs_per_split": args.pairs_per_split, "machine": machine(),
                                       "command": "python bench/consensus_steps.py " + " ".join(sys.argv[1:])}}

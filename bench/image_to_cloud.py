@@ -55,7 +55,7 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(ROOT))
 
-from bench.common import machine, pyplot, write_results  # noqa: E402
+from bench.common import machine, pyplot, recall_bars, write_results  # noqa: E402
 sys.path.insert(0, str(ROOT / "bench"))
 
 from rigid import run_open3d  # noqa: E402
@@ -355,17 +355,9 @@ def plot(results: dict[str, Any], path: Path) -> None:
     plt = pyplot()
     if plt is None:
         return
-    splits = list(results["splits"])
     methods = list(next(iter(results["splits"].values())))
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(12, 4), gridspec_kw={"width_ratios": [3, 2]})
-    w = 0.8 / len(methods)
-    for k, m in enumerate(methods):
-        vals = [results["splits"][s][m].get("recall", 0) * 100 for s in splits]
-        ax.bar(np.arange(len(splits)) + k * w, vals, w, label=m)
-    ax.set_xticks(np.arange(len(splits)) + w * (len(methods) - 1) / 2, [s.replace("_", "\n") for s in splits],
-                  fontsize=8)
-    ax.set_ylabel("registration recall (%)")
-    ax.set_ylim(0, 105)
+    recall_bars(ax, results)
     ax.legend(fontsize=7, loc="lower left")
     ax.set_title("image to cloud: RMSE < 0.1 m over the cloud points")
     syn = results["per_pair"].get("synthetic_640x480", [])

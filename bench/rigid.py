@@ -21,14 +21,14 @@ import platform
 import sys
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterable
 
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.common import machine, pyplot, write_results  # noqa: E402
+from bench.common import machine, pyplot, recall_bars, write_results  # noqa: E402
 
 from models.data.trust_pairs import random_motion  # noqa: E402
 from service.pipeline import DEFAULT_HYPOTHESES, RegistrationPipeline  # noqa: E402
@@ -57,11 +57,13 @@ def real_pairs(rng: np.random.Generator, motions: int) -> list[dict[str, Any]]:
     return out
 
 
-def synthetic_pairs(count: int, lo: float, hi: float, rng: np.random.Generator) -> list[dict[str, Any]]:
-    """``count`` held-out pairs with overlap in [lo, hi), at most 3 per scene, scanning TEST_SEEDS in order."""
+def synthetic_pairs(count: int, lo: float, hi: float, rng: np.random.Generator,
+                    seeds: Iterable[int] | None = None) -> list[dict[str, Any]]:
+    """``count`` pairs with overlap in [lo, hi), at most 3 per scene, scanning ``seeds`` in order (default: the
+    held-out TEST_SEEDS)."""
     from models.data.synthetic import TEST_SEEDS, make_scene_fragments, sample_pairs
     out: list[dict[str, Any]] = []
-    for seed in TEST_SEEDS:
+    for seed in TEST_SEEDS if seeds is None else seeds:
         if len(out) >= count:
             break
         frags = make_scene_fragments(seed)
@@ -218,16 +220,8 @@ def plot(results: dict[str, Any], path: Path) -> None:
     plt = pyplot()
     if plt is None:
         return
-    splits = list(results["splits"])
-    methods = list(next(iter(results["splits"].values())))
     fig, ax = plt.subplots(figsize=(9, 4))
-    w = 0.8 / len(methods)
-    for k, m in enumerate(methods):
-        vals = [results["splits"][s][m]["recall"] * 100 for s in splits]
-        ax.bar(np.arange(len(splits)) + k * w, vals, w, label=m)
-    ax.set_xticks(np.arange(len(splits)) + w * (len(methods) - 1) / 2, [s.replace("_", "\n") for s in splits], fontsize=8)
-    ax.set_ylabel("registration recall (%)")
-    ax.set_ylim(0, 105)
+    recall_bars(ax, results)
     ax.legend(fontsize=8)
     ax.set_title("rigid registration: RRE < 15 deg and RTE < 0.3 m")
     fig.tight_layout()

@@ -161,6 +161,13 @@ def save_checkpoint(path: Path, model: nn.Module, opt: torch.optim.Optimizer, st
     os.replace(tmp, path)
 
 
+def warmup_cosine_lr(step: int, lr: float, warmup: int, total: int) -> float:
+    """Linear warm-up over ``warmup`` steps, then a cosine decay to ~0 at ``total`` (+ a 1e-5 floor)."""
+    if step < warmup:
+        return lr * (step + 1) / warmup
+    return lr * 0.5 * (1 + math.cos(math.pi * (step - warmup) / max(1, total - warmup))) + 1e-5
+
+
 def load_model(checkpoint: Path, config_cls: Any = DiffRegConfig, model_cls: Any = DiffReg) -> tuple[Any, Any]:
     """Checkpoint -> (model in eval mode, config); other variants pass their config and model classes."""
     ck = torch.load(checkpoint, map_location="cpu", weights_only=False)
@@ -255,12 +262,9 @@ def main(argv: list[str] | None = None) -> None:
     step_mod: nn.Module = TrainStep(model, ab, cfg.matching.noise_scale, cfg.matching.noise, args.rollout)
     if world > 1:
         step_mod = nn.parallel.DistributedDataParallel(step_mod)
-    warmup = args.warmup
 
     def lr_at(s: int) -> float:
-        if s < warmup:
-            return args.lr * (s + 1) / warmup
-        return args.lr * 0.5 * (1 + math.cos(math.pi * (s - warmup) / max(1, args.steps - warmup))) + 1e-5
+        return warmup_cosine_lr(s, args.lr, args.warmup, args.steps)
 
     rng = np.random.default_rng(1000 * rank + start)
     g = torch.Generator().manual_seed(1000 * rank + start)

@@ -50,7 +50,7 @@ from models.i2c import DiffRegI2C, image_tensor
 from models.losses import matching_nce
 from models.schedule import alpha_bar_schedule, inference_timesteps
 from models.sinkhorn import sinkhorn_plan
-from models.train import load_model as load_variant, save_checkpoint  # shared with the 3-D variants
+from models.train import load_model as load_variant, save_checkpoint, warmup_cosine_lr  # shared with the 3-D variants
 from service.pipeline.pose import extract_correspondences, rotation_error_deg
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -446,9 +446,7 @@ def main(argv: list[str] | None = None) -> None:
     step_mod = I2CTrainStep(model, ab, args.nce_weight, args.aux_weight)
 
     def lr_at(s: int) -> float:
-        if s < args.warmup:
-            return args.lr * (s + 1) / args.warmup
-        return args.lr * 0.5 * (1 + math.cos(math.pi * (s - args.warmup) / max(1, args.steps - args.warmup))) + 1e-5
+        return warmup_cosine_lr(s, args.lr, args.warmup, args.steps)
 
     rng = np.random.default_rng(start)
     g = torch.Generator().manual_seed(start)

@@ -47,6 +47,17 @@ def random_rigid(rng: np.random.Generator, max_t: float = 2.0) -> np.ndarray:
     return out
 
 
+def poll_job(client: object, location: str, attempts: int = 200, interval: float = 0.05) -> dict:
+    """GET a /jobs location until the job is succeeded or failed (or ``attempts`` polls): its last JSON."""
+    import time
+    for _ in range(attempts):
+        v = client.get(location).json()  # type: ignore[attr-defined]
+        if v["status"] in ("succeeded", "failed"):
+            break
+        time.sleep(interval)
+    return v
+
+
 def make_client(model_dir: Path, **overrides: object) -> "Iterator[object]":
     from fastapi.testclient import TestClient
 

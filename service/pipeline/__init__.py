@@ -257,6 +257,8 @@ class RegistrationPipeline:
             feats = trust_features(transform_c, src_f, ref_f, src_tree, ref_tree, vs, fitness, score_pts,
                                    top.correspondences, top.inlier_mask, src.points_c, support(chains), k_hyp)
             conf = self.calibration.confidence(feats) if self.calibration else None
+            status = self.calibration.status(conf) if self.calibration and conf is not None else None
+            reasons = self.calibration.reasons(feats) if self.calibration and status not in (None, "ok") else []
         eye = np.eye(3)
         uncentre = lambda t: make_transform(eye, c_ref) @ t @ make_transform(eye, -c_src)  # noqa: E731
         timer.ms["total"] = round(sum(timer.ms.values()), 2)
@@ -273,11 +275,10 @@ class RegistrationPipeline:
                         for h in ranked],
             ambiguity=ambiguity(chains), prior=prior.describe(init_kept=init_c is not None and best.chain < 0),
             trust_features=feats, confidence=conf,
-            status=self.calibration.status(conf) if self.calibration and conf is not None else None,
+            status=status,
             estimated_overlap=fitness,
             timings_ms=timer.ms,
-            trust_reasons=self.calibration.reasons(feats)
-            if self.calibration and conf is not None and self.calibration.status(conf) != "ok" else [],
+            trust_reasons=reasons,
         )
 
     def info(self) -> dict[str, Any]:

@@ -233,19 +233,15 @@ class Calibration:
         """Up to ``top`` features that lower the confidence by more than ``min_effect`` logits, largest first:
         [{"feature", "value", "effect" (logit, < 0), "why"}]; only features whose weight has its natural sign
         (see REASONS)."""
-        out = []
-        for k, c in self.contributions(feats).items():
+        out, said = [], set()
+        contrib = self.contributions(feats)
+        for k, w in sorted(zip(self.features, self.weights), key=lambda kw: contrib[kw[0]]):
             sign, why = REASONS.get(k, (0, ""))
-            w = self.weights[self.features.index(k)]
-            if c < -min_effect and sign != 0 and np.sign(w) == sign:
-                out.append({"feature": k, "value": round(float(feats[k]), 6), "effect": round(c, 3), "why": why})
-        out.sort(key=lambda r: r["effect"])
-        seen, unique = set(), []
-        for r in out:                                   # free_space and free_space_share say the same thing
-            if r["why"] not in seen:
-                seen.add(r["why"])
-                unique.append(r)
-        return unique[:top]
+            if contrib[k] < -min_effect and sign != 0 and np.sign(w) == sign and why not in said:
+                said.add(why)                           # free_space and free_space_share say the same thing
+                out.append({"feature": k, "value": round(float(feats[k]), 6), "effect": round(contrib[k], 3),
+                            "why": why})
+        return out[:top]
 
     def status(self, confidence: float) -> str:
         if confidence >= self.thresholds["ok"]:

@@ -6,7 +6,6 @@ from __future__ import annotations
 import io
 import json
 import struct
-import time
 import zlib
 
 import numpy as np
@@ -18,7 +17,7 @@ from service.pipeline.image_to_cloud import (ImageToCloudPipeline, backproject, 
                                              reprojection_errors, solve_pnp)
 from service.pipeline.images import (Intrinsics, check_depth, check_intrinsics, decode_depth, decode_image)
 from service.pipeline.pose import make_transform
-from tests.conftest import GOLDEN, ROOT, TRAINED, make_client, random_rigid
+from tests.conftest import GOLDEN, ROOT, TRAINED, make_client, poll_job, random_rigid
 from tests.service.test_api import is_problem, ply_bytes
 
 # python export/export_i2c.py --tiny-random --set pose.min_confidence=0.0 --out tests/golden/tiny-i2c
@@ -304,11 +303,7 @@ def test_rgb_only_without_a_model_is_a_clear_422(sample):
 def test_jobs_run_image_to_cloud(client, sample):
     j = post(client, sample, path="/jobs", depth=False, num_hypotheses=1, num_steps=1)
     assert j.status_code == 202, j.text
-    for _ in range(400):
-        v = client.get(j.headers["location"]).json()
-        if v["status"] in ("succeeded", "failed"):
-            break
-        time.sleep(0.05)
+    v = poll_job(client, j.headers["location"], attempts=400)
     assert v["status"] == "succeeded", v
     assert v["result"]["mode"] == "image_to_cloud" and v["result"]["used_depth"] is False
 

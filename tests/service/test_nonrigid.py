@@ -8,7 +8,7 @@ import pytest
 
 from service.pipeline.ddim import initial_noise
 from service.pipeline.nonrigid import NonRigidPipeline, interpolate_flow
-from tests.conftest import GOLDEN, GOLDEN_NONRIGID, make_client
+from tests.conftest import GOLDEN, GOLDEN_NONRIGID, make_client, poll_job
 from tests.service.test_api import is_problem, ply_bytes
 
 
@@ -143,12 +143,7 @@ def test_http_nonrigid_json_body_and_jobs(client, pair):
     assert len(r.json()["flow"]) == len(doc["source"])
     j = client.post("/jobs", json=doc)
     assert j.status_code == 202
-    for _ in range(200):
-        v = client.get(j.headers["location"]).json()
-        if v["status"] in ("succeeded", "failed"):
-            break
-        import time
-        time.sleep(0.05)
+    v = poll_job(client, j.headers["location"], attempts=200)
     assert v["status"] == "succeeded", v
     assert v["result"]["mode"] == "nonrigid"
 
