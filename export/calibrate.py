@@ -25,6 +25,7 @@ from models.data.synthetic import TRAIN_SEEDS  # noqa: E402
 from models.data.trust_pairs import is_correct, trust_pairs  # noqa: E402
 from service.pipeline import RegistrationPipeline  # noqa: E402
 from service.pipeline.manifest import ModelManifest  # noqa: E402
+from service.pipeline.pose import DEFAULT_ICP_METHOD  # noqa: E402
 from service.pipeline.trust import Calibration, auroc, reliability  # noqa: E402
 
 
@@ -37,6 +38,9 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--l2", type=float, default=1e-2, help="L2 penalty of the logistic regression")
     ap.add_argument("--folds", type=int, default=5, help="folds (by scene) for Platt scaling and the thresholds")
+    ap.add_argument("--rows-out", type=Path, default=None,
+                    help="also write every pair's name, label and trust features here (JSON), for feature studies "
+                         "without re-running the pipeline")
     args = ap.parse_args()
     from tqdm import tqdm
     assert args.first_seed in TRAIN_SEEDS
@@ -53,7 +57,12 @@ def main() -> None:
     meta = {"pairs": len(pairs), "non_overlapping": int(sum(not p["overlapping"] for p in pairs)),
             "correct": int(sum(labels)), "first_scene_seed": args.first_seed,
             "seed_range": "training (models.data.synthetic.TRAIN_SEEDS)", "model_version": pipe.manifest.version,
+            "icp_method": str(pipe.config["pose"].get("icp_method", DEFAULT_ICP_METHOD)),
             "command": "python export/calibrate.py " + " ".join(sys.argv[1:]), "fit_seconds": round(time.time() - t0)}
+    if args.rows_out is not None:
+        args.rows_out.parent.mkdir(parents=True, exist_ok=True)
+        args.rows_out.write_text(json.dumps([{"name": p["name"], "overlapping": p["overlapping"], "overlap": p["overlap"],
+                                              "correct": bool(c), "features": r} for p, c, r in zip(pairs, labels, rows)]))
     groups = [p["name"].split("-vs-")[0] for p in pairs]        # a non-overlapping pair goes with its first scene
     cal = Calibration.fit(rows, labels, meta, groups=groups, folds=args.folds, l2=args.l2)
     conf = [cal.confidence(r) for r in rows]

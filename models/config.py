@@ -75,6 +75,7 @@ class PoseConfig:
     min_confidence: float = 0.0        # drop correspondences with lower plan mass
     icp_max_distance: float = 0.05     # m
     icp_iterations: int = 20
+    icp_method: str = "point_to_plane"  # service.pipeline.pose.refine_icp; "point_to_point" is the older one
 
 
 @dataclass(frozen=True)

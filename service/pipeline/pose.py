@@ -13,6 +13,8 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
+from service.pipeline.preprocess import pca_frames
+
 F64 = NDArray[np.float64]
 
 
@@ -213,6 +215,69 @@ def icp_point_to_point(src: F64, ref_tree: cKDTree, ref: F64, init: F64, max_dis
         if np.linalg.norm(step[:3, 3]) < 1e-5 and np.abs(step[:3, :3] - np.eye(3)).max() < 1e-6:
             break
     return transform
+
+
+ICP_METHODS = ("point_to_plane", "point_to_point")
+DEFAULT_ICP_METHOD = "point_to_plane"   # a manifest's pose.icp_method overrides it (models 0.2.0 and older have none)
+
+
+def rotvec_to_matrix(w: F64) -> F64:
+    """Rodrigues: rotation vector (3,) (axis * angle, radians) -> rotation matrix (3, 3)."""
+    th = float(np.linalg.norm(w))
+    if th < 1e-12:
+        return np.eye(3)
+    k = np.asarray(w, np.float64) / th
+    kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + np.sin(th) * kx + (1.0 - np.cos(th)) * kx @ kx
+
+
+def icp_point_to_plane(src: F64, ref_tree: cKDTree, ref: F64, init: F64, max_distance: float, iterations: int,
+                       normal_k: int = 10) -> F64:
+    """Point-to-plane ICP from init (Chen & Medioni; what Open3D's TransformationEstimationPointToPlane does):
+    each step minimises sum ((R p + t - q) . n_q)^2 over the pairs (p, nearest q within max_distance), linearised
+    in the rotation vector, then applied exactly (Rodrigues). src (n, 3), ref (m, 3) with its tree -> (4, 4).
+
+    It slides along surfaces, so it converges in a few steps where point-to-point needs many and lands
+    at the surfaces' sub-voxel alignment (point-to-point stops at the grid's quantisation). The target normals
+    (PCA of ``normal_k`` neighbours; their sign does not matter) are computed only for target points that
+    are some source point's match. A direction the pairs do not constrain (one plane: sliding along it) is
+    damped, not moved: the normal equations carry a small ridge term."""
+    transform = init.copy()
+    normals = np.zeros((len(ref), 3))
+    have = np.zeros(len(ref), dtype=bool)
+    k = min(int(normal_k), len(ref))
+    for _ in range(iterations):
+        moved = apply_transform(transform, src)
+        d, j = ref_tree.query(moved, k=1, distance_upper_bound=max_distance)
+        ok = np.isfinite(d)
+        if ok.sum() < 10 or k < 3:
+            break
+        jj = j[ok]
+        need = np.unique(jj[~have[jj]])
+        if len(need):
+            _, nb = ref_tree.query(ref[need], k=k)
+            normals[need] = pca_frames(ref[nb])[0]
+            have[need] = True
+        p, n = moved[ok], normals[jj]
+        r = ((p - ref[jj]) * n).sum(1)
+        a = np.concatenate([np.cross(p, n), n], axis=1)                   # d r / d (w, t)
+        h = a.T @ a
+        x = np.linalg.solve(h + (1e-6 * np.trace(h) / 6.0 + 1e-12) * np.eye(6), -a.T @ r)
+        transform = make_transform(rotvec_to_matrix(x[:3]), x[3:]) @ transform
+        if np.linalg.norm(x[3:]) < 1e-6 and np.linalg.norm(x[:3]) < 1e-7:
+            break
+    return transform
+
+
+def refine_icp(src: F64, ref_tree: cKDTree, ref: F64, init: F64, max_distance: float, iterations: int,
+               dof: str = "6", gravity: F64 | None = None, method: str = DEFAULT_ICP_METHOD) -> F64:
+    """The refinement stage: point-to-plane ICP for a free pose; point-to-point (whose every step keeps the
+    constraint) for dof "4" / "3" or when ``method`` asks for it."""
+    if method == "point_to_plane" and dof == "6":
+        return icp_point_to_plane(src, ref_tree, ref, init, max_distance, iterations)
+    if method not in ICP_METHODS:
+        raise ValueError(f"unknown ICP method {method!r}")
+    return icp_point_to_point(src, ref_tree, ref, init, max_distance, iterations, dof, gravity)
 
 
 def fitness_rmse(src: F64, ref_tree: cKDTree, transform: F64, max_distance: float) -> tuple[float, float]:

@@ -91,3 +91,9 @@ def test_corrupt_graph_bytes_with_matching_hash(copy):
     _edit(copy, lambda m: m["graphs"]["backbone"].update(sha256=digest))
     with pytest.raises(ModelContractError, match="cannot load"):
         RegistrationPipeline.load(copy)
+
+
+def test_unknown_icp_method(copy):
+    _edit(copy, lambda m: m["config"]["pose"].update(icp_method="gicp"))
+    with pytest.raises(ModelContractError, match="icp_method 'gicp'"):
+        RegistrationPipeline.load(copy)

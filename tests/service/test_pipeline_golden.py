@@ -57,4 +57,27 @@ def test_big_coordinates_give_the_same_answer(golden_dir):
     sh[:3, 3] = off
     want = sh @ a.transformation @ np.linalg.inv(sh)
     np.testing.assert_allclose(b.transformation[:3, :3], want[:3, :3], atol=1e-6)
-    np.testing.assert_allclose(b.transformation[:3, 3], want[:3, 3], atol=1e-3)
+    # Compare where the answers put the points, not the translation alone: at 4e6 m from the frame's origin a
+    # rotation difference of 1e-7 (float32 rounding of the re-centred clouds) moves t by 0.4 m while the
+    # points move by 0.1 um. The translation must still be the original frame's (off by ~off if it were not).
+    moved_b = (case["src"] + off) @ b.transformation[:3, :3].T + b.transformation[:3, 3]
+    moved_a = case["src"] @ a.transformation[:3, :3].T + a.transformation[:3, 3] + off
+    assert np.abs(moved_b - moved_a).max() < 1e-4
+    assert np.abs(b.transformation[:3, 3] - want[:3, 3]).max() < 1.0
+
+
+def test_refinement_follows_the_manifest_icp_method(golden_dir, monkeypatch):
+    """No pose.icp_method in the manifest (models up to 0.2.0): point-to-plane; a manifest may ask for
+    point-to-point (constrained requests, dof 4 / 3, always do: tests/service/test_pose.py)."""
+    import service.pipeline as sp
+    from service.pipeline.pose import refine_icp
+    case = np.load(golden_dir / "case_000.npz")
+    p = RegistrationPipeline.load(golden_dir, threads=1)
+    assert "icp_method" not in p.config["pose"]
+    seen = []
+    monkeypatch.setattr(sp, "refine_icp", lambda *a, **k: seen.append((a[6], a[8])) or refine_icp(*a, **k))
+    plane = p.register(case["src"], case["ref"], seed=1)
+    p.config["pose"]["icp_method"] = "point_to_point"
+    p2p = p.register(case["src"], case["ref"], seed=1)
+    assert seen == [("6", "point_to_plane"), ("6", "point_to_point")]
+    assert not np.allclose(plane.transformation, p2p.transformation, atol=1e-9)

@@ -2,10 +2,12 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from scipy.spatial import cKDTree
 
-from service.pipeline.pose import (apply_transform, extract_correspondences, fitness_rmse, icp_point_to_point,
-                                   ransac_rigid, rotation_error_deg, weighted_procrustes)
+from service.pipeline.pose import (apply_transform, extract_correspondences, fitness_rmse, icp_point_to_plane,
+                                   icp_point_to_point, make_transform, ransac_rigid, refine_icp, rotation_error_deg,
+                                   rotvec_to_matrix, weighted_procrustes)
 from tests.conftest import random_rigid
 
 
@@ -94,3 +96,53 @@ def test_edge_check_keeps_rigid_triples_and_drops_distorted(rng):
     ref2 = ref.copy()
     ref2[4] += 0.8                                                         # one point moved far: sides disagree
     assert _edge_consistent(src, ref2, idx, 0.9).tolist() == [True, False]
+
+
+def _wavy_surface(rng, n=4000):
+    ref = np.c_[rng.uniform(0, 2, n), rng.uniform(0, 2, n), np.zeros(n)]
+    ref[:, 2] = 0.3 * np.sin(3 * ref[:, 0]) + 0.2 * np.cos(2 * ref[:, 1])
+    return ref
+
+
+def test_point_to_plane_icp_is_tighter_than_point_to_point_in_few_steps(rng):
+    """Source and target sampled independently from one surface (no exact point pairs, as two scans):
+    point-to-plane lands within a fraction of the sample spacing in 10 steps; point-to-point does not."""
+    ref, surf = _wavy_surface(rng), _wavy_surface(rng)
+    small = make_transform(rotvec_to_matrix(np.radians([0.5, -1.0, 2.0])), np.array([0.02, -0.015, 0.01]))
+    src = apply_transform(np.linalg.inv(small), surf)
+    tree = cKDTree(ref)
+    plane = icp_point_to_plane(src, tree, ref, np.eye(4), 0.1, 10)
+    p2p = icp_point_to_point(src, tree, ref, np.eye(4), 0.1, 10)
+    err = lambda t: (rotation_error_deg(t[:3, :3], small[:3, :3]), np.linalg.norm(t[:3, 3] - small[:3, 3]))  # noqa: E731
+    assert err(plane)[0] < 0.1 and err(plane)[1] < 0.003
+    assert err(plane)[1] < 0.5 * err(p2p)[1]
+
+
+def test_point_to_plane_icp_does_not_slide_along_a_lone_plane(rng):
+    """One plane constrains only its normal, roll and pitch: those are corrected, the rest is left alone
+    (the ridge term), not pushed anywhere by noise."""
+    ref = np.c_[rng.uniform(-1, 1, 3000), rng.uniform(-1, 1, 3000), np.zeros(3000)]
+    init = make_transform(np.eye(3), np.array([0.03, -0.02, 0.04]))       # in-plane shift + 4 cm off the plane
+    src = ref[:2000] + rng.normal(0, 0.001, (2000, 3))
+    out = icp_point_to_plane(src, cKDTree(ref), ref, init, 0.1, 20)
+    assert abs(out[2, 3]) < 0.002                                           # off-plane offset removed
+    np.testing.assert_allclose(out[:2, 3], [0.03, -0.02], atol=0.005)       # in-plane offset kept
+    assert rotation_error_deg(out[:3, :3], np.eye(3)) < 0.2
+
+
+def test_refine_icp_dispatch(rng):
+    ref = _wavy_surface(rng, 2000)
+    tree, init = cKDTree(ref), make_transform(np.eye(3), np.array([0.01, 0.0, 0.02]))
+    np.testing.assert_array_equal(refine_icp(ref, tree, ref, init, 0.1, 5, method="point_to_point"),
+                                  icp_point_to_point(ref, tree, ref, init, 0.1, 5))
+    np.testing.assert_array_equal(refine_icp(ref, tree, ref, init, 0.1, 5, dof="4"),       # constraints: point-to-point
+                                  icp_point_to_point(ref, tree, ref, init, 0.1, 5, dof="4"))
+    np.testing.assert_array_equal(refine_icp(ref, tree, ref, init, 0.1, 5), icp_point_to_plane(ref, tree, ref, init, 0.1, 5))
+    with pytest.raises(ValueError, match="unknown ICP method"):
+        refine_icp(ref, tree, ref, init, 0.1, 5, method="gicp")
+
+
+def test_rotvec_to_matrix():
+    r = rotvec_to_matrix(np.array([0.0, 0.0, np.pi / 2]))
+    np.testing.assert_allclose(r @ [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], atol=1e-12)
+    np.testing.assert_array_equal(rotvec_to_matrix(np.zeros(3)), np.eye(3))
