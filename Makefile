@@ -72,9 +72,11 @@ bench: install-dev                ## every benchmark -> bench/results/*.json + p
 	$(BIN)/python bench/steps_diagnosis.py
 	$(BIN)/python bench/scaling.py
 	$(BIN)/python bench/trust.py
+	$(BIN)/python bench/trust.py --pairs 150 --seed-offset 500 --out bench/results/trust-scenes500.json
 	$(BIN)/python bench/load.py
 	$(BIN)/python bench/nonrigid.py
 	$(BIN)/python bench/image_to_cloud.py
+	$(BIN)/python bench/icp_methods.py
 	$(BIN)/python bench/report.py
 
 clean:

@@ -32,7 +32,7 @@ from service.pipeline.trust import Calibration, auroc, reliability  # noqa: E402
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--model-dir", type=Path, required=True)
-    ap.add_argument("--pairs", type=int, default=600)
+    ap.add_argument("--pairs", type=int, default=1800)
     ap.add_argument("--non-overlap", type=float, default=0.2)
     ap.add_argument("--first-seed", type=int, default=50_000, help="first training-range scene seed used")
     ap.add_argument("--threads", type=int, default=2)
