@@ -36,7 +36,8 @@ class RegisterOptions(BaseModel):
     seed: int = Field(0, ge=0, le=2**32 - 1, description="seed of the initial noise and RANSAC (same seed, same answer)")
     voxel_size: float | None = Field(None, ge=0.005, le=0.5,
                                      description="m; fine grid for ICP and fitness (the network's grids are fixed)")
-    refine: bool = Field(True, description="point-to-point ICP on the fine grid after RANSAC")
+    refine: bool = Field(True, description="ICP on the fine grid after RANSAC (point-to-plane; point-to-point "
+                                           "with dof 4 / 3)")
     units: str = Field("m", pattern="^(m|cm|mm)$", description="units of the uploaded coordinates (m, cm, mm); "
                        "the answer's translation is in the same units")
     return_steps: bool = Field(False, description="also return the pose read off x_t at every DDIM step")

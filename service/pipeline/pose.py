@@ -1,6 +1,6 @@
 """Pose from the denoised matching matrix, in NumPy: correspondence extraction, weighted Procrustes (SVD),
-vectorised RANSAC over coarse correspondences (as the paper does for 3DMatch), point-to-point ICP, and
-Open3D-style fitness / inlier RMSE.
+vectorised RANSAC over coarse correspondences (as the paper does for 3DMatch), point-to-plane and
+point-to-point ICP, and Open3D-style fitness / inlier RMSE.
 
 Transforms are named ``transform_src_to_ref`` (4, 4): p_ref = R @ p_src + t.
 """

@@ -1,7 +1,6 @@
 """Tier 5, HTTP: the app on the golden tiny model, through its lifespan (TestClient)."""
 from __future__ import annotations
 
-import io
 import json
 import shutil
 
