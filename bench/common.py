@@ -40,9 +40,13 @@ def recall_bars(ax: Any, results: dict[str, Any]) -> None:
     ax.set_ylim(0, 105)
 
 
-def write_results(results: dict[str, Any], out: Path, plot: Callable[[dict[str, Any], Path], None]) -> None:
-    """``out`` (JSON) and, beside it, the plot as ``out`` with a .png suffix."""
+def write_results(results: dict[str, Any], out: Path,
+                  plot: Callable[[dict[str, Any], Path], None] | None = None) -> None:
+    """``out`` (JSON) and, beside it, the plot (when given) as ``out`` with a .png suffix."""
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(results, indent=1) + "\n")
+    if plot is None:
+        print(f"wrote {out}")
+        return
     plot(results, out.with_suffix(".png"))
     print(f"wrote {out} and {out.with_suffix('.png')}")

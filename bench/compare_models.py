@@ -12,7 +12,6 @@ otherwise (K = 3 chains, seed 0).
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -23,7 +22,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.common import machine  # noqa: E402
+from bench.common import machine, write_results  # noqa: E402
 from bench.rigid import RRE_MAX, RTE_MAX, errors, synthetic_pairs  # noqa: E402
 from models.data.synthetic import TRAIN_SEEDS  # noqa: E402
 from service.pipeline import RegistrationPipeline  # noqa: E402
@@ -74,9 +73,7 @@ def main() -> None:
                                                  for k, (lo, hi, f) in SPLITS.items()},
                                       "machine": machine(),
                                       "command": "python bench/compare_models.py " + " ".join(sys.argv[1:])}}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(res, indent=1) + "\n")
-    print(f"wrote {args.out}")
+    write_results(res, args.out)
 
 
 if __name__ == "__main__":

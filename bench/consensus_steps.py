@@ -13,7 +13,6 @@ results file holds the plain S = 1 / S = 20 recall of the same model on the same
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -25,7 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import service.pipeline as pipeline_module  # noqa: E402
-from bench.common import machine  # noqa: E402
+from bench.common import machine, write_results  # noqa: E402
 from bench.compare_models import SPLITS, recall, train_range_pairs  # noqa: E402
 from service.pipeline.ddim import DdimSchedule, ddim_step, initial_noise  # noqa: E402
 from service.pipeline.graphs import OrtGraph  # noqa: E402
@@ -89,9 +88,7 @@ def main() -> None:
                                       "sigma_m": args.sigma, "ransac_iterations_per_step": args.ransac_iterations,
                                       "pairs_per_split": args.pairs_per_split, "machine": machine(),
                                       "command": "python bench/consensus_steps.py " + " ".join(sys.argv[1:])}}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(res, indent=1) + "\n")
-    print(f"wrote {args.out}")
+    write_results(res, args.out)
 
 
 if __name__ == "__main__":

@@ -5,7 +5,7 @@
 Point-to-plane was adopted after looking at the failures of bench/image_to_cloud.py's 40 synthetic views
 (TEST_SEEDS[0:40]); this script measures both methods on those views and on 40 fresh ones (TEST_SEEDS[40:80])
 that played no part in the choice, so the gain that carries over can be told from the selection effect.
-Same view generation and cloud resampling as bench/image_to_cloud.py; the pipeline runs in process (no HTTP),
+Views and clouds from bench/image_to_cloud.synthetic_cases; the pipeline runs in process (no HTTP),
 everything else identical between the two methods (same model, calibration, seeds).
 """
 from __future__ import annotations
@@ -22,25 +22,12 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench.common import machine, pyplot, write_results  # noqa: E402
-from bench.image_to_cloud import pose_errors, resample  # noqa: E402
+from bench.image_to_cloud import pose_errors, synthetic_cases  # noqa: E402
 from service.pipeline import RegistrationPipeline  # noqa: E402
 from service.pipeline.image_to_cloud import ImageToCloudPipeline  # noqa: E402
-from service.pipeline.images import Intrinsics  # noqa: E402
 from service.pipeline.pose import ICP_METHODS  # noqa: E402
 
 GROUPS = {"views_0_39 (method chosen on these)": (0, 40), "views_40_79 (fresh)": (40, 80)}
-
-
-def views(lo: int, hi: int, cloud_points: int) -> list[dict[str, Any]]:
-    from models.data.rgbd import TEST_SEEDS, make_rgbd_sample
-    rng = np.random.default_rng(505 + lo)
-    out = []
-    for seed in list(TEST_SEEDS)[lo:hi]:
-        s = make_rgbd_sample(seed, 640, 480)
-        out.append({"seed": seed, "image": s.image, "depth": s.depth, "gt": s.T_cloud_to_camera,
-                    "cloud": resample(s.cloud, cloud_points, rng),
-                    "k": Intrinsics(float(s.K[0, 0]), float(s.K[1, 1]), float(s.K[0, 2]), float(s.K[1, 2]))})
-    return out
 
 
 def main() -> None:
@@ -54,13 +41,13 @@ def main() -> None:
     pipe = ImageToCloudPipeline(rigid)
     res: dict[str, Any] = {"groups": {}, "per_view": []}
     for group, (lo, hi) in GROUPS.items():
-        cases = views(lo, hi, args.cloud_points)
+        cases = synthetic_cases(hi - lo, 640, 480, args.cloud_points, start=lo)
         res["groups"][group] = {}
         for method in ICP_METHODS:
             rigid.config["pose"]["icp_method"] = method
             rmse, ms = [], []
             for c in cases:
-                r = pipe.register(c["image"], c["cloud"], c["k"], c["depth"], 1000.0)
+                r = pipe.register(c["image"], c["cloud"], c["k"], c["depth"], c["depth_scale"])
                 e = pose_errors(r.transformation, c["gt"], c["cloud"])
                 rmse.append(e["rmse"])
                 ms.append(r.timings_ms.get("refine", 0.0))

@@ -96,16 +96,17 @@ def resample(cloud: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
     return np.concatenate([cloud, extra])
 
 
-def synthetic_cases(count: int, width: int, height: int, cloud_points: int) -> list[dict[str, Any]]:
+def synthetic_cases(count: int, width: int, height: int, cloud_points: int, start: int = 0) -> list[dict[str, Any]]:
+    """Held-out views TEST_SEEDS[start:start + count] (the benchmark's are start = 0), clouds resampled."""
     from models.data.rgbd import TEST_SEEDS, make_rgbd_sample
     out = []
-    rng = np.random.default_rng(505)
-    for seed in list(TEST_SEEDS)[:count]:
+    rng = np.random.default_rng(505 + start)
+    for seed in list(TEST_SEEDS)[start:start + count]:
         t0 = time.perf_counter()
         s = make_rgbd_sample(seed, width, height)
         cloud = resample(s.cloud, cloud_points, rng)
         k = Intrinsics(float(s.K[0, 0]), float(s.K[1, 1]), float(s.K[0, 2]), float(s.K[1, 2]))
-        out.append({"name": f"rgbd_{seed}", "image": s.image, "depth": s.depth, "cloud": cloud, "k": k,
+        out.append({"name": f"rgbd_{seed}", "seed": seed, "image": s.image, "depth": s.depth, "cloud": cloud, "k": k,
                     "depth_scale": 1000.0, "gt": s.T_cloud_to_camera, "overlap": s.overlap,
                     "cloud_points_generated": len(s.cloud)})
         print(f"  generated {seed}: {len(s.cloud)} -> {len(cloud)} points, overlap {s.overlap:.2f} "

@@ -28,7 +28,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.common import machine  # noqa: E402
+from bench.common import machine, write_results  # noqa: E402
 
 
 def free_port() -> int:
@@ -179,9 +179,7 @@ def main() -> None:
                    "max": max(rss) if rss else None, "samples": mem},
         "server_5xx_other_than_503": sum(v for k, v in codes.items() if k.startswith("5") and k != "503"),
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(res, indent=1) + "\n")
-    plot(res, args.out.with_suffix(".png"))
+    write_results(res, args.out, plot)
     print(json.dumps({k: v for k, v in res.items() if k != "rss_mb"}, indent=1))
     print("rss", {k: v for k, v in res["rss_mb"].items() if k != "samples"})
     print(f"wrote {args.out}")

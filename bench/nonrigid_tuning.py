@@ -18,6 +18,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench.common import write_results  # noqa: E402
 from bench.nonrigid import correspondence_metrics, test_pairs  # noqa: E402
 from models.data.deforming import MATCH_SPLITS  # noqa: E402
 from service.pipeline.nonrigid import NonRigidPipeline  # noqa: E402
@@ -52,8 +53,7 @@ def main() -> None:
     out = {"rows": rows, "best": best, "pairs_per_split": args.pairs_per_split, "seeds": "90000..",
            "model": pipe.info()["model_name"] + " " + pipe.info()["version"],
            "command": "python bench/nonrigid_tuning.py " + " ".join(sys.argv[1:])}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(out, indent=1) + "\n")
+    write_results(out, args.out)
     print("best", best)
 
 

@@ -30,10 +30,6 @@ MODEL = ROOT / "artifacts" / "diffreg-pc2pc-0.2.0"
 I2C = ROOT / "artifacts" / "diffreg-i2c-0.1.0"
 
 
-def _row(v: Any) -> str:
-    return json.dumps(v)
-
-
 def layout(body: dict[str, Any], rows: int = 3) -> str:
     """The README's layout: one key per line, matrices row by row, long row lists cut to ``rows`` rows,
     each hypothesis on one line with its first matrix row."""
@@ -43,17 +39,17 @@ def layout(body: dict[str, Any], rows: int = 3) -> str:
         end = "," if i < len(items) - 1 else ""
         if k == "transformation":
             out.append(f' "{k}": [')
-            out += [f"  {_row(r)}" + ("," if j < len(v) - 1 else "") for j, r in enumerate(v)]
+            out += [f"  {json.dumps(r)}" + ("," if j < len(v) - 1 else "") for j, r in enumerate(v)]
             out.append(f" ]{end}")
         elif k == "hypotheses":
             out.append(f' "{k}": [')
             for j, h in enumerate(v):
                 cut = {**h, "transformation": "@@"}
-                line = json.dumps(cut).replace('"@@"', f"[{_row(h['transformation'][0])}, ...]")
+                line = json.dumps(cut).replace('"@@"', f"[{json.dumps(h['transformation'][0])}, ...]")
                 out.append(f"  {line}" + ("," if j < len(v) - 1 else ""))
             out.append(f" ]{end}")
         elif isinstance(v, list) and len(v) > rows and all(isinstance(r, list) for r in v):
-            shown = ", ".join(_row(r) for r in v[:rows])
+            shown = ", ".join(json.dumps(r) for r in v[:rows])
             out.append(f' "{k}": [{shown}, ... {len(v) - rows} more rows]{end}')
         else:
             out.append(f' "{k}": {json.dumps(v)}{end}')

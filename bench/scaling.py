@@ -25,7 +25,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.common import machine  # noqa: E402
+from bench.common import machine, write_results  # noqa: E402
 REAL = ROOT.parent / "shared" / "data" / "real" / "3dmatch_redkitchen"
 from service.settings import DEFAULT_MODEL_DIR  # noqa: E402
 
@@ -114,10 +114,7 @@ def main() -> None:
                                                    else args.model_dir),
                                   "machine": machine(),
                                   "ort_threads": args.threads}}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(res, indent=1) + "\n")
-    plot(res, args.out.with_suffix(".png"))
-    print(f"wrote {args.out} and {args.out.with_suffix('.png')}")
+    write_results(res, args.out, plot)
 
 
 def plot(res: dict[str, Any], path: Path) -> None:

@@ -9,7 +9,6 @@ motions), same success criterion (RRE < 15 deg and RTE < 0.3 m). Time is the in-
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 from typing import Any
@@ -19,7 +18,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.common import machine  # noqa: E402
+from bench.common import machine, write_results  # noqa: E402
 sys.path.insert(0, str(ROOT / "bench"))
 
 from rigid import REAL, errors, real_pairs, run_diffreg, summarise, synthetic_pairs  # noqa: E402
@@ -67,10 +66,7 @@ def main() -> None:
                                       "machine": machine(),
                                       "ort_threads": args.threads,
                                       "command": "python bench/steps.py " + " ".join(sys.argv[1:])}}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(res, indent=1) + "\n")
-    plot(res, args.out.with_suffix(".png"))
-    print(f"wrote {args.out} and {args.out.with_suffix('.png')}")
+    write_results(res, args.out, plot)
 
 
 def plot(res: dict[str, Any], path: Path) -> None:

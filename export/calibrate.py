@@ -25,7 +25,7 @@ from models.data.synthetic import TRAIN_SEEDS  # noqa: E402
 from models.data.trust_pairs import is_correct, trust_pairs  # noqa: E402
 from service.pipeline import RegistrationPipeline  # noqa: E402
 from service.pipeline.manifest import ModelManifest  # noqa: E402
-from service.pipeline.pose import DEFAULT_ICP_METHOD  # noqa: E402
+from service.pipeline.pose import icp_method  # noqa: E402
 from service.pipeline.trust import Calibration, auroc, reliability  # noqa: E402
 
 
@@ -57,7 +57,7 @@ def main() -> None:
     meta = {"pairs": len(pairs), "non_overlapping": int(sum(not p["overlapping"] for p in pairs)),
             "correct": int(sum(labels)), "first_scene_seed": args.first_seed,
             "seed_range": "training (models.data.synthetic.TRAIN_SEEDS)", "model_version": pipe.manifest.version,
-            "icp_method": str(pipe.config["pose"].get("icp_method", DEFAULT_ICP_METHOD)),
+            "icp_method": icp_method(pipe.config["pose"]),
             "command": "python export/calibrate.py " + " ".join(sys.argv[1:]), "fit_seconds": round(time.time() - t0)}
     if args.rows_out is not None:
         args.rows_out.parent.mkdir(parents=True, exist_ok=True)

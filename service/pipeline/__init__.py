@@ -18,7 +18,7 @@ from service.errors import BadInput, ModelContractError
 from service.pipeline.ddim import DdimSchedule
 from service.pipeline.hypotheses import Hypothesis, ambiguity, rank, support
 from service.pipeline.manifest import ModelManifest
-from service.pipeline.pose import (DEFAULT_ICP_METHOD, ICP_METHODS, extract_correspondences, fitness_rmse,
+from service.pipeline.pose import (ICP_METHODS, extract_correspondences, fitness_rmse, icp_method,
                                    make_transform, ransac_rigid, refine_icp)
 from service.pipeline.parse import estimate_spacing
 from service.pipeline.preprocess import CloudInputs, prepare_cloud
@@ -149,7 +149,7 @@ class RegistrationPipeline:
         self.manifest = manifest
         self.calibration = calibration
         self.config = manifest.config
-        method = self.config.get("pose", {}).get("icp_method", DEFAULT_ICP_METHOD)
+        method = icp_method(self.config.get("pose", {}))
         if method not in ICP_METHODS:
             raise ModelContractError(f"manifest pose.icp_method {method!r}: this service knows {list(ICP_METHODS)}")
         self.backbone = manifest.open_graph("backbone", threads)
@@ -249,7 +249,7 @@ class RegistrationPipeline:
                 icp_src = src_f[::max(1, -(-len(src_f) // ICP_POINTS))]
                 refined_c = refine_icp(icp_src, ref_tree, ref_f, transform_c, float(pose_cfg["icp_max_distance"]),
                                        int(pose_cfg["icp_iterations"]), prior.dof, prior.gravity,
-                                       str(pose_cfg.get("icp_method", DEFAULT_ICP_METHOD)))
+                                       icp_method(pose_cfg))
                 if accept is None or accept(refined_c[None, :3, :3], refined_c[None, :3, 3])[0]:
                     transform_c = refined_c                # ICP may not leave the trust region
         with timer("evaluate"):

@@ -221,6 +221,11 @@ ICP_METHODS = ("point_to_plane", "point_to_point")
 DEFAULT_ICP_METHOD = "point_to_plane"   # a manifest's pose.icp_method overrides it (models 0.2.0 and older have none)
 
 
+def icp_method(pose_cfg: dict) -> str:
+    """The refinement a model's pose config asks for (DEFAULT_ICP_METHOD when it names none)."""
+    return str(pose_cfg.get("icp_method", DEFAULT_ICP_METHOD))
+
+
 def rotvec_to_matrix(w: F64) -> F64:
     """Rodrigues: rotation vector (3,) (axis * angle, radians) -> rotation matrix (3, 3)."""
     th = float(np.linalg.norm(w))
