@@ -5,10 +5,12 @@
 """
 from __future__ import annotations
 
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterable, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -29,6 +31,7 @@ MIN_SUPERPOINTS = 16
 Progress = Callable[[str, int, int], None]   # (stage, done, total); may raise to abort
 SCORE_POINTS = 20000          # fine points used to score each hypothesis
 ICP_POINTS = 50000            # fine source points used by ICP (a 2 M-point scan has ~10^5-10^6 fine points)
+ICP_TOLERANCE_VOXELS = 0.004  # ICP stops when a step moves no point by 0.4 % of the voxel (0.1 mm at 2.5 cm)
 MIN_RANSAC_PER_CHAIN = 5000
 DEFAULT_HYPOTHESES = 3        # K: 18/20 -> 20/20 random motions of the real pair (README)
 
@@ -98,6 +101,20 @@ class RegistrationResult:
     trust_reasons: list[dict[str, Any]] = field(default_factory=list)   # why it is not ok (Calibration.reasons)
 
 
+T = TypeVar("T")
+R = TypeVar("R")
+
+
+def _map(fn: Callable[[T], R], items: Iterable[T], workers: int) -> list[R]:
+    """``[fn(x) for x in items]`` on up to ``workers`` threads (the NumPy, SciPy and onnxruntime work inside
+    releases the GIL), results in order; the first exception is raised after every started call has ended."""
+    items = list(items)
+    if workers <= 1 or len(items) <= 1:
+        return [fn(x) for x in items]
+    with ThreadPoolExecutor(min(workers, len(items)), thread_name_prefix="diffreg") as ex:
+        return list(ex.map(fn, items))
+
+
 class _Timer:
     def __init__(self) -> None:
         self.ms: dict[str, float] = {}
@@ -149,11 +166,14 @@ class RegistrationPipeline:
         self.manifest = manifest
         self.calibration = calibration
         self.config = manifest.config
+        self.threads = max(1, int(threads))
+        # the K DDIM chains run side by side, one per core, each denoiser call on threads // workers cores
+        self.chain_workers = max(1, min(self.threads, DEFAULT_HYPOTHESES))
         method = icp_method(self.config.get("pose", {}))
         if method not in ICP_METHODS:
             raise ModelContractError(f"manifest pose.icp_method {method!r}: this service knows {list(ICP_METHODS)}")
         self.backbone = manifest.open_graph("backbone", threads)
-        self.denoiser = manifest.open_graph("denoiser", threads)
+        self.denoiser = manifest.open_graph("denoiser", max(1, self.threads // self.chain_workers))
 
     @classmethod
     def load(cls, model_dir: Path | str, threads: int = 2) -> "RegistrationPipeline":
@@ -181,6 +201,7 @@ class RegistrationPipeline:
         into a pose, ranks them (service.pipeline.hypotheses) and refines the best one.
         ``progress(stage, done, total)`` is called at every stage start, every DDIM step and every RANSAC
         batch; an exception it raises (a cancelled request, a passed deadline) aborts the work there."""
+        t_start = time.perf_counter()
         timer = _Timer()
         tick: Progress = progress or (lambda stage, done, total: None)
         tick("preprocess", 0, 1)
@@ -188,8 +209,8 @@ class RegistrationPipeline:
         src64, ref64 = np.asarray(source, np.float64), np.asarray(target, np.float64)
         c_src, c_ref = src64.mean(0), ref64.mean(0)                        # re-centre before float32 work
         with timer("preprocess"):
-            src = self._prepare(src64 - c_src, voxel_size, "source")
-            ref = self._prepare(ref64 - c_ref, voxel_size, "target")
+            src, ref = _map(lambda a: self._prepare(*a), [(src64 - c_src, voxel_size, "source"),
+                                                          (ref64 - c_ref, voxel_size, "target")], self.threads)
             src_f, ref_f = src.points_f.astype(np.float64), ref.points_f.astype(np.float64)
             ref_tree, src_tree = cKDTree(ref_f), cKDTree(src_f)
             score_pts = src_f[::max(1, len(src_f) // SCORE_POINTS)]         # fitness of K hypotheses on <= ~20 k
@@ -212,29 +233,40 @@ class RegistrationPipeline:
         k_hyp = max(1, int(num_hypotheses))
         iters = max(MIN_RANSAC_PER_CHAIN, int(pose_cfg["ransac_iterations"]) // k_hyp)
         total_steps = k_hyp * schedule.num_steps
-        hyps: list[Hypothesis] = []
-        timer.ms["denoise"] = timer.ms["pose"] = 0.0
-        for k in range(k_hyp):
-            tick("denoise", k * schedule.num_steps, total_steps)
-            chain_cb = lambda i, n, k=k: tick("denoise", k * schedule.num_steps + i, total_steps)  # noqa: E731
+        n_sp = (len(src.points_c), len(ref.points_c))
+        steps_done, lock = [0], threading.Lock()
+
+        def on_step(i: int, n: int) -> None:
+            with lock:
+                steps_done[0] += 1
+                done = steps_done[0]
+            tick("denoise", done, total_steps)
+
+        def run_chain(k: int) -> tuple[Hypothesis, float, float]:
+            """One DDIM chain from x_T seeded by (seed, k) -> its pose hypothesis, denoise ms, pose ms.
+            Deterministic in k alone, so chains may run side by side (the answer does not depend on it)."""
+            tick("denoise", steps_done[0], total_steps)
             t0 = time.perf_counter()
-            res = sample(self.denoiser, schedule, feats, (len(src.points_c), len(ref.points_c)),
-                         np.random.default_rng([seed, k]), float(cfg["matching"]["noise_scale"]), chain_cb)
+            res = sample(self.denoiser, schedule, feats, n_sp, np.random.default_rng([seed, k]),
+                         float(cfg["matching"]["noise_scale"]), on_step)
             t1 = time.perf_counter()
             corr = extract_correspondences(res.x0_pred, float(pose_cfg["min_confidence"]))
             s_pts = src.points_c[corr[:, 0].astype(np.int64)].astype(np.float64)
             r_pts = ref.points_c[corr[:, 1].astype(np.int64)].astype(np.float64)
             rr = ransac_rigid(s_pts, r_pts, corr[:, 2], float(pose_cfg["inlier_threshold"]), iters,
-                              np.random.default_rng([seed, k, 1]), tick=lambda k=k: tick("pose", k, k_hyp),
+                              np.random.default_rng([seed, k, 1]), tick=lambda: tick("pose", k, k_hyp),
                               dof=prior.dof, gravity=prior.gravity, accept=accept)
             score, _ = fitness_rmse(score_pts, ref_tree, rr.transform_src_to_ref, 2.0 * vs)
-            hyps.append(Hypothesis(rr.transform_src_to_ref, score,
-                                   float(rr.inlier_mask.mean()) if len(corr) else 0.0, int(rr.inlier_mask.sum()),
-                                   k, corr, rr.inlier_mask, res.warps,
-                                   float(res.x0_pred.sum()) / max(1, min(res.x0_pred.shape))))
-            timer.ms["denoise"] += (t1 - t0) * 1000.0
-            timer.ms["pose"] += (time.perf_counter() - t1) * 1000.0
-        timer.ms["denoise"], timer.ms["pose"] = round(timer.ms["denoise"], 2), round(timer.ms["pose"], 2)
+            hyp = Hypothesis(rr.transform_src_to_ref, score, float(rr.inlier_mask.mean()) if len(corr) else 0.0,
+                             int(rr.inlier_mask.sum()), k, corr, rr.inlier_mask, res.warps,
+                             float(res.x0_pred.sum()) / max(1, min(res.x0_pred.shape)))
+            return hyp, (t1 - t0) * 1000.0, (time.perf_counter() - t1) * 1000.0
+
+        with timer("chains"):
+            outs = _map(run_chain, range(k_hyp), min(self.chain_workers, k_hyp))
+        hyps: list[Hypothesis] = [o[0] for o in outs]
+        timer.ms["denoise"] = round(sum(o[1] for o in outs), 2)      # summed over chains (they may overlap:
+        timer.ms["pose"] = round(sum(o[2] for o in outs), 2)         # "chains" is their wall time)
         if init_c is not None:                          # the caller's guess competes as one more hypothesis
             score, _ = fitness_rmse(score_pts, ref_tree, init_c, 2.0 * vs)
             hyps.append(Hypothesis(init_c, score, 0.0, 0, -1, np.zeros((0, 3)), np.zeros(0, bool), [], 0.0))
@@ -249,11 +281,11 @@ class RegistrationPipeline:
                 icp_src = src_f[::max(1, -(-len(src_f) // ICP_POINTS))]
                 refined_c = refine_icp(icp_src, ref_tree, ref_f, transform_c, float(pose_cfg["icp_max_distance"]),
                                        int(pose_cfg["icp_iterations"]), prior.dof, prior.gravity,
-                                       icp_method(pose_cfg))
+                                       icp_method(pose_cfg), workers=self.threads, tolerance=ICP_TOLERANCE_VOXELS * vs)
                 if accept is None or accept(refined_c[None, :3, :3], refined_c[None, :3, 3])[0]:
                     transform_c = refined_c                # ICP may not leave the trust region
         with timer("evaluate"):
-            fitness, rmse = fitness_rmse(src_f, ref_tree, transform_c, 2.0 * vs)
+            fitness, rmse = fitness_rmse(src_f, ref_tree, transform_c, 2.0 * vs, self.threads)
             src_idx = _input_index(src, corr[:, 0], src_tree)
             ref_idx = _input_index(ref, corr[:, 1], ref_tree)
             top = chains[0]
@@ -264,7 +296,7 @@ class RegistrationPipeline:
             reasons = self.calibration.reasons(feats) if self.calibration and status not in (None, "ok") else []
         eye = np.eye(3)
         uncentre = lambda t: make_transform(eye, c_ref) @ t @ make_transform(eye, -c_src)  # noqa: E731
-        timer.ms["total"] = round(sum(timer.ms.values()), 2)
+        timer.ms["total"] = round((time.perf_counter() - t_start) * 1000.0, 2)
         return RegistrationResult(
             transformation=uncentre(transform_c),
             fitness=fitness, inlier_rmse=rmse,

@@ -200,13 +200,14 @@ def ransac_rigid(src: F64, ref: F64, weights: F64, threshold: float, iterations:
 
 
 def icp_point_to_point(src: F64, ref_tree: cKDTree, ref: F64, init: F64, max_distance: float,
-                       iterations: int, dof: str = "6", gravity: F64 | None = None) -> F64:
+                       iterations: int, dof: str = "6", gravity: F64 | None = None, workers: int = 1) -> F64:
     """Point-to-point ICP from init: src (n, 3), ref (m, 3) with its tree -> refined transform (4, 4).
-    With dof "4" / "3" every step keeps the constraint, so the result does too (given a constrained init)."""
+    With dof "4" / "3" every step keeps the constraint, so the result does too (given a constrained init).
+    ``workers``: threads for the nearest-neighbour queries (the answer does not depend on it)."""
     transform = init.copy()
     for _ in range(iterations):
         moved = apply_transform(transform, src)
-        d, j = ref_tree.query(moved, k=1, distance_upper_bound=max_distance)
+        d, j = ref_tree.query(moved, k=1, distance_upper_bound=max_distance, workers=workers)
         ok = np.isfinite(d)
         if ok.sum() < 10:
             break
@@ -237,7 +238,7 @@ def rotvec_to_matrix(w: F64) -> F64:
 
 
 def icp_point_to_plane(src: F64, ref_tree: cKDTree, ref: F64, init: F64, max_distance: float, iterations: int,
-                       normal_k: int = 10) -> F64:
+                       normal_k: int = 10, workers: int = 1, tolerance: float = 0.0) -> F64:
     """Point-to-plane ICP from init (Chen & Medioni; what Open3D's TransformationEstimationPointToPlane does):
     each step minimises sum ((R p + t - q) . n_q)^2 over the pairs (p, nearest q within max_distance), linearised
     in the rotation vector, then applied exactly (Rodrigues). src (n, 3), ref (m, 3) with its tree -> (4, 4).
@@ -246,21 +247,25 @@ def icp_point_to_plane(src: F64, ref_tree: cKDTree, ref: F64, init: F64, max_dis
     at the surfaces' sub-voxel alignment (point-to-point stops at the grid's quantisation). The target normals
     (PCA of ``normal_k`` neighbours; their sign does not matter) are computed only for target points that
     are some source point's match. A direction the pairs do not constrain (one plane: sliding along it) is
-    damped, not moved: the normal equations carry a small ridge term."""
+    damped, not moved: the normal equations carry a small ridge term.
+    ``tolerance`` (m, 0 = off): stop once a step moves no source point by more than it (bounded by
+    |t| + |w| max |p|); without it the loop runs until the step is below 1 um / 0.1 urad or ``iterations``, which on
+    real scans takes 2x the steps for changes under 0.01 deg (some pairs end in a 2-cycle of two nearest-point
+    sets and use every iteration)."""
     transform = init.copy()
     normals = np.zeros((len(ref), 3))
     have = np.zeros(len(ref), dtype=bool)
     k = min(int(normal_k), len(ref))
     for _ in range(iterations):
         moved = apply_transform(transform, src)
-        d, j = ref_tree.query(moved, k=1, distance_upper_bound=max_distance)
+        d, j = ref_tree.query(moved, k=1, distance_upper_bound=max_distance, workers=workers)
         ok = np.isfinite(d)
         if ok.sum() < 10 or k < 3:
             break
         jj = j[ok]
         need = np.unique(jj[~have[jj]])
         if len(need):
-            _, nb = ref_tree.query(ref[need], k=k)
+            _, nb = ref_tree.query(ref[need], k=k, workers=workers)
             normals[need] = pca_frames(ref[nb])[0]
             have[need] = True
         p, n = moved[ok], normals[jj]
@@ -271,24 +276,31 @@ def icp_point_to_plane(src: F64, ref_tree: cKDTree, ref: F64, init: F64, max_dis
         transform = make_transform(rotvec_to_matrix(x[:3]), x[3:]) @ transform
         if np.linalg.norm(x[3:]) < 1e-6 and np.linalg.norm(x[:3]) < 1e-7:
             break
+        if tolerance > 0 and (np.linalg.norm(x[3:]) + np.linalg.norm(x[:3]) * np.sqrt((p * p).sum(1).max())
+                              < tolerance):
+            break
     return transform
 
 
 def refine_icp(src: F64, ref_tree: cKDTree, ref: F64, init: F64, max_distance: float, iterations: int,
-               dof: str = "6", gravity: F64 | None = None, method: str = DEFAULT_ICP_METHOD) -> F64:
-    """The refinement stage: point-to-plane ICP for a free pose; point-to-point (whose every step keeps the
-    constraint) for dof "4" / "3" or when ``method`` asks for it."""
+               dof: str = "6", gravity: F64 | None = None, method: str = DEFAULT_ICP_METHOD, workers: int = 1,
+               tolerance: float = 0.0) -> F64:
+    """The refinement stage: point-to-plane ICP for a free pose (stopping at ``tolerance``, see
+    icp_point_to_plane); point-to-point (whose every step keeps the constraint) for dof "4" / "3" or when
+    ``method`` asks for it."""
     if method == "point_to_plane" and dof == "6":
-        return icp_point_to_plane(src, ref_tree, ref, init, max_distance, iterations)
+        return icp_point_to_plane(src, ref_tree, ref, init, max_distance, iterations, workers=workers,
+                                  tolerance=tolerance)
     if method not in ICP_METHODS:
         raise ValueError(f"unknown ICP method {method!r}")
-    return icp_point_to_point(src, ref_tree, ref, init, max_distance, iterations, dof, gravity)
+    return icp_point_to_point(src, ref_tree, ref, init, max_distance, iterations, dof, gravity, workers)
 
 
-def fitness_rmse(src: F64, ref_tree: cKDTree, transform: F64, max_distance: float) -> tuple[float, float]:
+def fitness_rmse(src: F64, ref_tree: cKDTree, transform: F64, max_distance: float, workers: int = 1
+                 ) -> tuple[float, float]:
     """Open3D ``evaluate_registration`` semantics: share of source points with a target point within
     max_distance, and the RMSE over those: -> (fitness, inlier_rmse)."""
-    d, _ = ref_tree.query(apply_transform(transform, src), k=1, distance_upper_bound=max_distance)
+    d, _ = ref_tree.query(apply_transform(transform, src), k=1, distance_upper_bound=max_distance, workers=workers)
     ok = np.isfinite(d)
     if not ok.any():
         return 0.0, 0.0

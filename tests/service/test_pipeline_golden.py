@@ -81,3 +81,35 @@ def test_refinement_follows_the_manifest_icp_method(golden_dir, monkeypatch):
     p2p = p.register(case["src"], case["ref"], seed=1)
     assert seen == [("6", "point_to_plane"), ("6", "point_to_point")]
     assert not np.allclose(plane.transformation, p2p.transformation, atol=1e-9)
+
+
+def test_chains_side_by_side_give_the_same_answer(golden_dir):
+    """The K DDIM chains (and the two clouds' preprocessing) may run on several threads; each chain is
+    seeded by (seed, k) alone, so the answer, its hypotheses and trust features equal the one-thread run."""
+    case = np.load(golden_dir / "case_000.npz")
+    par = RegistrationPipeline.load(golden_dir, threads=2)
+    seq = RegistrationPipeline.load(golden_dir, threads=1)
+    assert par.chain_workers == 2 and seq.chain_workers == 1
+    a = par.register(case["src"], case["ref"], seed=5, num_hypotheses=3)
+    b = seq.register(case["src"], case["ref"], seed=5, num_hypotheses=3)
+    np.testing.assert_array_equal(a.transformation, b.transformation)
+    assert [h.chain for h in a.hypotheses] == [h.chain for h in b.hypotheses]
+    np.testing.assert_array_equal(a.correspondences, b.correspondences)
+    assert a.trust_features == b.trust_features and a.confidence == b.confidence
+    assert a.timings_ms["total"] >= a.timings_ms["chains"]
+
+
+def test_a_failing_chain_is_raised_not_lost(golden_dir):
+    """An exception in one chain's progress hook (a cancelled request) reaches the caller."""
+    case = np.load(golden_dir / "case_000.npz")
+    p = RegistrationPipeline.load(golden_dir, threads=2)
+
+    class Stop(Exception):
+        pass
+
+    def progress(stage, done, total):
+        if stage == "pose":
+            raise Stop(stage)
+    import pytest
+    with pytest.raises(Stop):
+        p.register(case["src"], case["ref"], seed=5, num_hypotheses=3, progress=progress)

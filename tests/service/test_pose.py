@@ -146,3 +146,34 @@ def test_rotvec_to_matrix():
     r = rotvec_to_matrix(np.array([0.0, 0.0, np.pi / 2]))
     np.testing.assert_allclose(r @ [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], atol=1e-12)
     np.testing.assert_array_equal(rotvec_to_matrix(np.zeros(3)), np.eye(3))
+
+
+def test_icp_workers_do_not_change_the_answer(rng):
+    ref, surf = _wavy_surface(rng), _wavy_surface(rng)
+    init = make_transform(rotvec_to_matrix(np.radians([0.5, -1.0, 2.0])), np.array([0.02, -0.015, 0.01]))
+    tree = cKDTree(ref)
+    for fn in (icp_point_to_plane, icp_point_to_point):
+        np.testing.assert_array_equal(fn(surf, tree, ref, init, 0.1, 10), fn(surf, tree, ref, init, 0.1, 10, workers=2))
+
+
+def test_point_to_plane_tolerance_stops_early_within_it(rng):
+    """A tolerance stops the loop once a step moves no point by more than it: fewer iterations, and the
+    answer moves every point by about the tolerance at most relative to running to the 1 um stop."""
+    import service.pipeline.pose as pose
+    ref, surf = _wavy_surface(rng), _wavy_surface(rng)
+    small = make_transform(rotvec_to_matrix(np.radians([0.5, -1.0, 2.0])), np.array([0.02, -0.015, 0.01]))
+    src = apply_transform(np.linalg.inv(small), surf)
+    tree = cKDTree(ref)
+    counted = []
+    orig = pose.rotvec_to_matrix
+    pose.rotvec_to_matrix = lambda w: counted.append(1) or orig(w)                # one call per iteration
+    try:
+        full = icp_point_to_plane(src, tree, ref, np.eye(4), 0.1, 50)
+        n_full = len(counted)
+        counted.clear()
+        loose = icp_point_to_plane(src, tree, ref, np.eye(4), 0.1, 50, tolerance=1e-4)
+        n_loose = len(counted)
+    finally:
+        pose.rotvec_to_matrix = orig
+    assert n_loose < n_full
+    assert np.abs(apply_transform(full, src) - apply_transform(loose, src)).max() < 5e-4
