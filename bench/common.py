@@ -13,6 +13,12 @@ def machine() -> str:
     return f"{platform.machine()}, {os.cpu_count()} cpus"
 
 
+def load_average() -> list[float] | None:
+    """1, 5, 15-minute load averages (None where the OS has none): recorded at a bench's end, because times
+    measured while other work shared the cores are pessimistic."""
+    return [round(x, 2) for x in os.getloadavg()] if hasattr(os, "getloadavg") else None
+
+
 def pyplot() -> Any | None:
     """matplotlib.pyplot on the Agg backend, or None (with a note) when matplotlib is missing."""
     try:

@@ -55,7 +55,7 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(ROOT))
 
-from bench.common import machine, pyplot, recall_bars, write_results  # noqa: E402
+from bench.common import load_average, machine, pyplot, recall_bars, write_results  # noqa: E402
 sys.path.insert(0, str(ROOT / "bench"))
 
 from rigid import run_open3d  # noqa: E402
@@ -341,7 +341,7 @@ def main() -> None:
         "omp_num_threads": os.environ.get("OMP_NUM_THREADS"), "image_size": [args.width, args.height],
         "cloud_points": args.cloud_points,
         "machine": machine(), "python": platform.python_version(),
-        "load_average_at_end": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+        "load_average_at_end": load_average(),
         "command": "python bench/image_to_cloud.py " + " ".join(sys.argv[1:]),
         "criteria": f"recall: RMSE < {RMSE_MAX} m over the cloud points (est vs GT camera frame); inlier: pixel "
                     f"back-projected with the frame's depth within {INLIER_DIST} m of its cloud point under the GT",

@@ -28,7 +28,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.common import machine, pyplot, recall_bars, write_results  # noqa: E402
+from bench.common import load_average, machine, pyplot, recall_bars, write_results  # noqa: E402
 
 from models.data.trust_pairs import random_motion  # noqa: E402
 from service.pipeline import DEFAULT_HYPOTHESES, RegistrationPipeline  # noqa: E402
@@ -210,7 +210,7 @@ def main() -> None:
     results["meta"] = {"model": pipe.info()["model_name"], "version": pipe.info()["version"],
                        "num_steps": args.num_steps or pipe.info()["default_num_steps"],
                        "num_hypotheses": args.hypotheses, "ort_threads": args.threads,
-                       "machine": machine(), "python": platform.python_version(),
+                       "machine": machine(), "python": platform.python_version(), "load_average_at_end": load_average(),
                        "command": "python bench/rigid.py " + " ".join(sys.argv[1:]),
                        "criteria": f"RRE < {RRE_MAX} deg and RTE < {RTE_MAX} m; inlier at {INLIER_DIST} m"}
     write_results(results, args.out, plot)
