@@ -349,7 +349,7 @@ class ImageToCloudPipeline:
         rows, n_in, med = _finish(t_c2cam, k, pix[si], ci, corr[:, 2], cloud, thr)
         ms.update({key: v for key, v in r.timings_ms.items() if key != "total"})
         ms["correspondences"] = round((time.perf_counter() - t1) * 1000.0, 2)
-        ms["total"] = round(sum(ms.values()), 2)
+        ms["total"] = round((time.perf_counter() - t0) * 1000.0, 2)     # wall time ("chains" overlap)
         return ImageToCloudResult(
             transformation=t_c2cam, used_depth=True, registered=True, correspondences=rows, num_inliers=n_in,
             inlier_threshold_px=thr, reprojection_error_px=med, num_steps=r.num_steps, seed=seed,

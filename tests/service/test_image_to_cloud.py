@@ -216,7 +216,12 @@ def test_http_rgbd_answer_shape(client, sample):
     assert (rows[:, 2] < len(sample.cloud)).all()
     assert body["num_inliers"] == int(((rows[:, 4] >= 0) & (rows[:, 4] < body["inlier_threshold_px"])).sum())
     assert body["image_size"] == {"width": 160, "height": 120} and body["num_depth_points"] > 1000
-    assert {"backproject", "preprocess", "backbone", "denoise", "pose", "total"} <= set(body["timings_ms"])
+    ms = body["timings_ms"]
+    assert {"backproject", "preprocess", "backbone", "chains", "denoise", "pose", "total"} <= set(ms)
+    # total is wall time: the stages plus the chains' wall time, not their (overlapping) per-chain sums
+    staged = sum(ms[k] for k in ("backproject", "preprocess", "backbone", "chains", "refine", "evaluate",
+                                 "correspondences") if k in ms)
+    assert staged <= ms["total"] + 1.0 and ms["total"] < staged + 50.0
     assert set(body["num_superpoints"]) == {"depth", "cloud"}
 
 
