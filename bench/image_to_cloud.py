@@ -96,12 +96,14 @@ def resample(cloud: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
     return np.concatenate([cloud, extra])
 
 
-def synthetic_cases(count: int, width: int, height: int, cloud_points: int, start: int = 0) -> list[dict[str, Any]]:
-    """Held-out views TEST_SEEDS[start:start + count] (the benchmark's are start = 0), clouds resampled."""
+def synthetic_cases(count: int, width: int, height: int, cloud_points: int, start: int = 0,
+                    seeds: range | None = None) -> list[dict[str, Any]]:
+    """Views seeds[start:start + count] (default seeds: the held-out TEST_SEEDS; the benchmark's are start = 0),
+    clouds resampled."""
     from models.data.rgbd import TEST_SEEDS, make_rgbd_sample
     out = []
     rng = np.random.default_rng(505 + start)
-    for seed in list(TEST_SEEDS)[start:start + count]:
+    for seed in (TEST_SEEDS if seeds is None else seeds)[start:start + count]:
         t0 = time.perf_counter()
         s = make_rgbd_sample(seed, width, height)
         cloud = resample(s.cloud, cloud_points, rng)
