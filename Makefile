@@ -65,18 +65,20 @@ golden: install-dev               ## regenerate the tiny golden test artifacts (
 	$(BIN)/python export/export_onnx.py --tiny-random --variant nonrigid --out tests/golden/tiny-nonrigid
 	$(BIN)/python tests/golden/make_cases.py
 
-bench: install-dev                ## every benchmark -> bench/results/*.json + png, then the README tables
+bench: install-dev                ## every benchmark, as the committed bench/results/*.json were made (their meta.command), then the README tables
 	$(BIN)/pip install -q -e '.[bench]'
-	$(BIN)/python bench/rigid.py
-	$(BIN)/python bench/steps.py
-	$(BIN)/python bench/steps_diagnosis.py
-	$(BIN)/python bench/scaling.py
-	$(BIN)/python bench/trust.py
-	$(BIN)/python bench/trust.py --pairs 150 --seed-offset 500 --out bench/results/trust-scenes500.json
-	$(BIN)/python bench/load.py
-	$(BIN)/python bench/nonrigid.py
-	$(BIN)/python bench/image_to_cloud.py
-	$(BIN)/python bench/icp_methods.py
+	$(BIN)/python bench/rigid.py --real-motions 6
+	$(BIN)/python bench/steps.py --pairs-per-split 15 --real-motions 1 --threads 1
+	$(BIN)/python bench/steps_diagnosis.py --pairs-per-split 40
+	$(BIN)/python bench/scaling.py --threads 1
+	$(BIN)/python bench/trust.py --threads 1 --pairs 500 --seed-offset 600
+	$(BIN)/python bench/trust.py --threads 1 --pairs 150 --seed-offset 500 --out bench/results/trust-scenes500.json
+	$(BIN)/python bench/load.py --requests 1000
+	$(BIN)/python bench/nonrigid.py --pairs-per-split 60 --steps 1 20 --threads 2 --timing-runs 7
+	$(BIN)/python bench/image_to_cloud.py --threads 2
+	$(BIN)/python bench/icp_methods.py --threads 1
+	$(BIN)/python bench/rgbd_hypotheses.py
+	$(BIN)/python bench/readme_examples.py
 	$(BIN)/python bench/report.py
 
 clean:
