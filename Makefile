@@ -77,6 +77,7 @@ bench: install-dev                ## every benchmark, as the committed bench/res
 	$(BIN)/python bench/nonrigid.py --pairs-per-split 60 --steps 1 20 --threads 2 --timing-runs 7
 	$(BIN)/python bench/image_to_cloud.py --threads 2
 	$(BIN)/python bench/icp_methods.py --threads 1
+	$(BIN)/python bench/icp_stop.py
 	$(BIN)/python bench/rgbd_hypotheses.py
 	$(BIN)/python bench/readme_examples.py
 	$(BIN)/python bench/report.py
