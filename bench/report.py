@@ -57,17 +57,20 @@ def _peaks(r: dict) -> str:
 
 
 def scaling_table(res: dict) -> str:
-    rows = ["| points per cloud | upload (MB/cloud) | parse | preprocess | backbone | denoise | pose | refine | "
-            "total (s) | peak RSS (MB) after parse / preprocess / end | RRE (°) |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    rows = ["| points per cloud | upload (MB/cloud) | parse | preprocess | backbone | chains (denoise + pose) | refine | "
+            "evaluate | total (s) | peak RSS (MB) after parse / preprocess / end | RRE (°) |",
+            "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in res["rows"]:
-        t = r["timings_ms"]
+        t = dict(r["timings_ms"])
+        t.setdefault("chains", t.get("denoise", 0) + t.get("pose", 0))    # results from before "chains" existed
         rows.append(f"| {r['points_per_cloud']:,} | {r['upload_mb_per_cloud']} | " +
-                    " | ".join(f"{t.get(k, 0) / 1000:.2f}" for k in ("parse", "preprocess", "backbone", "denoise",
-                                                                      "pose", "refine")) +
+                    " | ".join(f"{t.get(k, 0) / 1000:.2f}" for k in ("parse", "preprocess", "backbone", "chains",
+                                                                      "refine", "evaluate")) +
                     f" | {r['total_ms_with_parse'] / 1000:.2f} | {_peaks(r)} | {r['rre_deg']:.2f} |")
     m = res["meta"]
+    load = f"; load average {m['load_average_at_end'][0]:.1f} at the end" if m.get("load_average_at_end") else ""
     rows += ["", f"`{m['command']}` — {res['rows'][0]['data']}, resampled; {m['machine']}, {m['ort_threads']} ORT "
-             "threads; stage times in seconds, one fresh process per size."]
+             f"threads{load}; stage times in seconds, one fresh process per size."]
     return "\n".join(rows)
 
 

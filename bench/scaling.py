@@ -6,7 +6,7 @@ Clouds: the real 3DMatch pair (cloud_bin_1 -> cloud_bin_0, ../shared/data/real) 
 cloud (with replacement, 3 mm jitter; above its native ~260 k points that is a denser scan of the same room),
 sent through the whole in-process request path: binary PLY bytes -> parse -> pipeline (default settings).
 Each size runs in a fresh subprocess so its peak RSS (ru_maxrss) is its own; ``peak_rss_mb_by_stage`` is the
-peak reached by the end of each stage (parse, preprocess, backbone, denoise, pose, refine). Without the real data, a
+peak reached by the end of each stage (parse, preprocess, backbone, denoise / pose, refine). Without the real data, a
 synthetic held-out scene is used instead (the JSON says which).
 """
 from __future__ import annotations
@@ -25,7 +25,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.common import machine, write_results  # noqa: E402
+from bench.common import load_average, machine, write_results  # noqa: E402
 REAL = ROOT.parent / "shared" / "data" / "real" / "3dmatch_redkitchen"
 from service.settings import DEFAULT_MODEL_DIR  # noqa: E402
 
@@ -112,7 +112,7 @@ def main() -> None:
     res = {"rows": rows, "meta": {"command": "python bench/scaling.py " + " ".join(sys.argv[1:]),
                                   "model_dir": str(args.model_dir.relative_to(ROOT) if args.model_dir.is_relative_to(ROOT)
                                                    else args.model_dir),
-                                  "machine": machine(),
+                                  "machine": machine(), "load_average_at_end": load_average(),
                                   "ort_threads": args.threads}}
     write_results(res, args.out, plot)
 
@@ -123,7 +123,8 @@ def plot(res: dict[str, Any], path: Path) -> None:
     import matplotlib.pyplot as plt
     rows = res["rows"]
     n = [r["points_per_cloud"] for r in rows]
-    stages = [k for k in rows[0]["timings_ms"] if k != "total"]
+    skip = {"total"} | ({"denoise", "pose"} if "chains" in rows[0]["timings_ms"] else set())   # inside "chains"
+    stages = [k for k in rows[0]["timings_ms"] if k not in skip]
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
     bottom = np.zeros(len(rows))
     for st in stages:
