@@ -187,6 +187,9 @@ def main() -> None:
     splits["synthetic_overlap_10_30"] = synthetic_pairs(args.pairs_per_split, 0.1, 0.3, rng)
     splits["synthetic_overlap_30_100"] = synthetic_pairs(args.pairs_per_split, 0.3, 1.01, rng)
 
+    first = next(iter(splits.values()))[0]
+    for fn in methods.values():          # warm-up (onnxruntime arenas, Open3D's first call): a served process has
+        fn(first)                        # done it already, so no method's first pair pays for it
     results: dict[str, Any] = {"splits": {}, "per_pair": {}}
     for split, pairs in splits.items():
         results["splits"][split] = {}

@@ -377,6 +377,7 @@ def _prepare_image_to_cloud(request: Request, inp: ImageToCloudInputs, settings:
         warnings.append(f"cloud: {w}")
     _check_limits(opts, settings)
     k_hyp = opts.num_hypotheses or settings.default_hypotheses
+    escalate = None if opts.num_hypotheses else settings.escalate_hypotheses   # a K the caller names is kept
     timeout_s = opts.timeout_ms / 1000.0 if opts.timeout_ms else settings.request_timeout_s
     f_m = UNIT_M[opts.units]
     depth_scale = 1000.0 if opts.depth_scale is None else float(opts.depth_scale)
@@ -384,7 +385,7 @@ def _prepare_image_to_cloud(request: Request, inp: ImageToCloudInputs, settings:
     def call_i2c(token: CancelToken) -> ImageToCloudResult:
         r = pipeline.register(inp.image, cloud, inp.intrinsics, inp.depth, depth_scale, num_steps=opts.num_steps,
                               seed=opts.seed, num_hypotheses=k_hyp, refine=opts.refine, voxel_size=opts.voxel_size,
-                              progress=token.check)
+                              progress=token.check, escalate_to=escalate)
         r.transformation[:3, 3] /= f_m                                     # back in the cloud's units
         return r
     return pipeline, call_i2c, opts, timeout_s, warnings
@@ -412,6 +413,7 @@ async def _prepare_call(request: Request) -> tuple[AnyPipeline, Call, RegisterOp
     if opts.num_hypotheses is not None and opts.num_hypotheses > settings.max_hypotheses:
         raise BadInput(f"num_hypotheses {opts.num_hypotheses} exceeds the limit {settings.max_hypotheses}")
     k_hyp = opts.num_hypotheses or settings.default_hypotheses
+    escalate = None if opts.num_hypotheses else settings.escalate_hypotheses   # a K the caller names is kept
     timeout_s = opts.timeout_ms / 1000.0 if opts.timeout_ms else settings.request_timeout_s
 
     f_m = UNIT_M[opts.units]
@@ -438,7 +440,8 @@ async def _prepare_call(request: Request) -> tuple[AnyPipeline, Call, RegisterOp
 
     def call(token: CancelToken) -> RegistrationResult:
         r = pipeline.register(src, ref, num_steps=opts.num_steps, seed=opts.seed, voxel_size=opts.voxel_size,
-                              refine=opts.refine, num_hypotheses=k_hyp, progress=token.check, prior=prior)
+                              refine=opts.refine, num_hypotheses=k_hyp, progress=token.check, prior=prior,
+                              escalate_to=escalate)
         if opts.units != "m":                                              # translations back in the caller's units
             f = UNIT_M[opts.units]
             for t in [r.transformation, *r.step_transformations, *(h.transformation for h in r.hypotheses)]:

@@ -6,7 +6,7 @@ from pathlib import Path
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from service.pipeline import DEFAULT_HYPOTHESES
+from service.pipeline import DEFAULT_HYPOTHESES, ESCALATE_HYPOTHESES
 
 DEFAULT_MODEL_DIR = Path(__file__).resolve().parents[1] / "artifacts" / "diffreg-pc2pc-0.2.0"
 DEFAULT_NONRIGID_MODEL_DIR = Path(__file__).resolve().parents[1] / "artifacts" / "diffreg-nonrigid-0.1.0"
@@ -38,6 +38,9 @@ class Settings(BaseSettings):
     max_num_steps: int = Field(100, ge=1)
     default_hypotheses: int = Field(DEFAULT_HYPOTHESES, ge=1, le=16, description="DDIM chains per request when the request "
                                     "does not say (num_hypotheses); see README 'Hypotheses and ambiguity'")
+    escalate_hypotheses: int = Field(ESCALATE_HYPOTHESES, ge=0, le=16, description="DDIM chains in all when the "
+                                     "answer of the first default_hypotheses is not 'ok' (requests without "
+                                     "num_hypotheses only; 0 = never)")
     max_hypotheses: int = Field(8, ge=1, le=16)
     log_level: str = "info"
     api_key: str | None = None

@@ -18,7 +18,7 @@ from scipy.spatial import cKDTree
 
 from service.errors import BadInput, ModelContractError
 from service.pipeline.ddim import DdimSchedule
-from service.pipeline.hypotheses import Hypothesis, ambiguity, rank, support
+from service.pipeline.hypotheses import Hypothesis, ambiguity, rank, rank_by_confidence, support
 from service.pipeline.manifest import ModelManifest
 from service.pipeline.pose import (ICP_METHODS, extract_correspondences, fitness_rmse, icp_method,
                                    make_transform, ransac_rigid, refine_icp)
@@ -34,6 +34,7 @@ ICP_POINTS = 50000            # fine source points used by ICP (a 2 M-point scan
 ICP_TOLERANCE_VOXELS = 0.004  # ICP stops when a step moves no point by 0.4 % of the voxel (0.1 mm at 2.5 cm)
 MIN_RANSAC_PER_CHAIN = 5000
 DEFAULT_HYPOTHESES = 3        # K: 18/20 -> 20/20 random motions of the real pair (README)
+ESCALATE_HYPOTHESES = 8       # K after escalation: when the best of the first K is not "ok" (README, Hypotheses)
 
 
 @dataclass(frozen=True)
@@ -126,8 +127,8 @@ class _Timer:
     def __enter__(self) -> None:
         return None
 
-    def __exit__(self, *exc: object) -> None:
-        self.ms[self._name] = round((time.perf_counter() - self._t0) * 1000.0, 2)
+    def __exit__(self, *exc: object) -> None:               # a stage timed twice (escalation) adds up
+        self.ms[self._name] = round(self.ms.get(self._name, 0.0) + (time.perf_counter() - self._t0) * 1000.0, 2)
 
 
 def backbone_feed(src: CloudInputs, ref: CloudInputs) -> dict[str, NDArray[np.float32]]:
@@ -193,12 +194,17 @@ class RegistrationPipeline:
 
     def register(self, source: NDArray[np.floating], target: NDArray[np.floating], *, num_steps: int | None = None,
                  seed: int = 0, voxel_size: float | None = None, refine: bool = True, num_hypotheses: int = DEFAULT_HYPOTHESES,
-                 progress: Progress | None = None, prior: Prior | None = None) -> RegistrationResult:
+                 progress: Progress | None = None, prior: Prior | None = None,
+                 escalate_to: int | None = ESCALATE_HYPOTHESES) -> RegistrationResult:
         """(n, 3), (m, 3) metres, any frames -> RegistrationResult (transform maps source into target).
         ``prior`` (see Prior): a dof constraint and/or an initial guess with a trust region.
 
         ``num_hypotheses`` K > 1 runs K DDIM chains from independent x_T (seeded by (seed, k)), turns each
-        into a pose, ranks them (service.pipeline.hypotheses) and refines the best one.
+        into a pose, ranks them (service.pipeline.hypotheses) and refines the best one. With a calibration,
+        poses that disagree are ranked by their calibrated confidence (hypotheses.rank_by_confidence), and
+        ``escalate_to`` > K adds chains K..escalate_to-1 when the refined answer of the first K is not "ok",
+        then ranks, refines and evaluates again over all of them. A prior ``init`` keeps the fitness ranking
+        and K (the guess has no correspondences for the trust features).
         ``progress(stage, done, total)`` is called at every stage start, every DDIM step and every RANSAC
         batch; an exception it raises (a cancelled request, a passed deadline) aborts the work there."""
         t_start = time.perf_counter()
@@ -265,35 +271,44 @@ class RegistrationPipeline:
         with timer("chains"):
             outs = _map(run_chain, range(k_hyp), min(self.chain_workers, k_hyp))
         hyps: list[Hypothesis] = [o[0] for o in outs]
+        k_final = max(k_hyp, int(escalate_to or 0))
+        while True:                    # once, or twice when the answer of the first K chains is not "ok"
+            ranked, _ = self._rank(hyps, src, src_f, ref_f, src_tree, ref_tree, vs, score_pts, init_c, timer)
+            best = ranked[0]
+            chains = [h for h in ranked if h.chain >= 0]
+            transform_c, corr = best.transform_c, chains[0].correspondences
+            warps = (best if best.chain >= 0 else chains[0]).warps
+            if refine:
+                tick("refine", 0, 1)
+                with timer("refine"):
+                    icp_src = src_f[::max(1, -(-len(src_f) // ICP_POINTS))]
+                    refined_c = refine_icp(icp_src, ref_tree, ref_f, transform_c, float(pose_cfg["icp_max_distance"]),
+                                           int(pose_cfg["icp_iterations"]), prior.dof, prior.gravity, icp_method(pose_cfg),
+                                           workers=self.threads, tolerance=ICP_TOLERANCE_VOXELS * vs)
+                    if accept is None or accept(refined_c[None, :3, :3], refined_c[None, :3, 3])[0]:
+                        transform_c = refined_c                # ICP may not leave the trust region
+            with timer("evaluate"):
+                fitness, rmse = fitness_rmse(src_f, ref_tree, transform_c, 2.0 * vs, self.threads)
+                top = chains[0]
+                trust_f = trust_features(transform_c, src_f, ref_f, src_tree, ref_tree, vs, fitness, score_pts,
+                                       top.correspondences, top.inlier_mask, src.points_c, support(chains), k_hyp)
+                conf = self.calibration.confidence(trust_f) if self.calibration else None
+                status = self.calibration.status(conf) if self.calibration and conf is not None else None
+            if k_final <= k_hyp or init_c is not None or status in (None, "ok"):
+                break
+            total_steps = k_final * schedule.num_steps                  # escalate: chains k_hyp .. k_final - 1
+            t0 = time.perf_counter()
+            more = _map(run_chain, range(k_hyp, k_final), min(self.chain_workers, k_final - k_hyp))
+            timer.ms["chains"] = round(timer.ms["chains"] + (time.perf_counter() - t0) * 1000.0, 2)
+            outs += more
+            hyps += [o[0] for o in more]
+            k_hyp = k_final
         timer.ms["denoise"] = round(sum(o[1] for o in outs), 2)      # summed over chains (they may overlap:
         timer.ms["pose"] = round(sum(o[2] for o in outs), 2)         # "chains" is their wall time)
-        if init_c is not None:                          # the caller's guess competes as one more hypothesis
-            score, _ = fitness_rmse(score_pts, ref_tree, init_c, 2.0 * vs)
-            hyps.append(Hypothesis(init_c, score, 0.0, 0, -1, np.zeros((0, 3)), np.zeros(0, bool), [], 0.0))
-        ranked = rank(hyps)
-        best = ranked[0]
-        chains = [h for h in ranked if h.chain >= 0]
-        transform_c, corr = best.transform_c, chains[0].correspondences
-        warps = (best if best.chain >= 0 else chains[0]).warps
-        if refine:
-            tick("refine", 0, 1)
-            with timer("refine"):
-                icp_src = src_f[::max(1, -(-len(src_f) // ICP_POINTS))]
-                refined_c = refine_icp(icp_src, ref_tree, ref_f, transform_c, float(pose_cfg["icp_max_distance"]),
-                                       int(pose_cfg["icp_iterations"]), prior.dof, prior.gravity,
-                                       icp_method(pose_cfg), workers=self.threads, tolerance=ICP_TOLERANCE_VOXELS * vs)
-                if accept is None or accept(refined_c[None, :3, :3], refined_c[None, :3, 3])[0]:
-                    transform_c = refined_c                # ICP may not leave the trust region
         with timer("evaluate"):
-            fitness, rmse = fitness_rmse(src_f, ref_tree, transform_c, 2.0 * vs, self.threads)
             src_idx = _input_index(src, corr[:, 0], src_tree)
             ref_idx = _input_index(ref, corr[:, 1], ref_tree)
-            top = chains[0]
-            feats = trust_features(transform_c, src_f, ref_f, src_tree, ref_tree, vs, fitness, score_pts,
-                                   top.correspondences, top.inlier_mask, src.points_c, support(chains), k_hyp)
-            conf = self.calibration.confidence(feats) if self.calibration else None
-            status = self.calibration.status(conf) if self.calibration and conf is not None else None
-            reasons = self.calibration.reasons(feats) if self.calibration and status not in (None, "ok") else []
+            reasons = self.calibration.reasons(trust_f) if self.calibration and status not in (None, "ok") else []
         eye = np.eye(3)
         uncentre = lambda t: make_transform(eye, c_ref) @ t @ make_transform(eye, -c_src)  # noqa: E731
         timer.ms["total"] = round((time.perf_counter() - t_start) * 1000.0, 2)
@@ -309,12 +324,40 @@ class RegistrationPipeline:
             hypotheses=[HypothesisOut(uncentre(h.transform_c), h.score, h.inlier_ratio, h.num_inliers, h.chain)
                         for h in ranked],
             ambiguity=ambiguity(chains), prior=prior.describe(init_kept=init_c is not None and best.chain < 0),
-            trust_features=feats, confidence=conf,
+            trust_features=trust_f, confidence=conf,
             status=status,
             estimated_overlap=fitness,
             timings_ms=timer.ms,
             trust_reasons=reasons,
         )
+
+    def _confidence(self, h: Hypothesis, agreeing: int, k_hyp: int, src: CloudInputs, src_f: NDArray[np.float64],
+                    ref_f: NDArray[np.float64], src_tree: cKDTree, ref_tree: cKDTree, vs: float,
+                    score_pts: NDArray[np.float64]) -> float:
+        """Calibrated confidence of one coarse hypothesis (its fitness on score_pts, support = agreeing)."""
+        assert self.calibration is not None
+        f = trust_features(h.transform_c, src_f, ref_f, src_tree, ref_tree, vs, h.score, score_pts,
+                           h.correspondences, h.inlier_mask, src.points_c, agreeing, k_hyp)
+        return self.calibration.confidence(f)
+
+    def _rank(self, hyps: list[Hypothesis], src: CloudInputs, src_f: NDArray[np.float64], ref_f: NDArray[np.float64],
+              src_tree: cKDTree, ref_tree: cKDTree, vs: float, score_pts: NDArray[np.float64],
+              init_c: NDArray[np.float64] | None, timer: _Timer) -> tuple[list[Hypothesis], float | None]:
+        """Chains' hypotheses -> (ranked, confidence of the best when computed). With a prior init the guess
+        competes as one more hypothesis under the fitness ranking (it has no correspondences for the trust
+        features); without a calibration the ranking is by fitness."""
+        t0 = time.perf_counter()
+        if init_c is not None or self.calibration is None:
+            extra = []
+            if init_c is not None:                      # the caller's guess competes as one more hypothesis
+                score, _ = fitness_rmse(score_pts, ref_tree, init_c, 2.0 * vs)
+                extra = [Hypothesis(init_c, score, 0.0, 0, -1, np.zeros((0, 3)), np.zeros(0, bool), [], 0.0)]
+            out: tuple[list[Hypothesis], float | None] = (rank(hyps + extra), None)
+        else:
+            out = rank_by_confidence(hyps, lambda h, n: self._confidence(h, n, len(hyps), src, src_f, ref_f,
+                                                                          src_tree, ref_tree, vs, score_pts))
+        timer.ms["rank"] = round(timer.ms.get("rank", 0.0) + (time.perf_counter() - t0) * 1000.0, 2)
+        return out
 
     def info(self) -> dict[str, Any]:
         return self.manifest.info()

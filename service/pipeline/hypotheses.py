@@ -14,6 +14,7 @@ be trusted blindly. With K = 1 it is 0 by definition (nothing to compare).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -48,6 +49,37 @@ def agrees(a: F64, b: F64, rot_deg: float, trans_m: float) -> bool:
 def rank(hyps: list[Hypothesis]) -> list[Hypothesis]:
     """Best first: higher score, then more inliers, then lower chain index (deterministic)."""
     return sorted(hyps, key=lambda h: (-h.score, -h.num_inliers, h.chain))
+
+
+def groups(ranked: list[Hypothesis], rot_deg: float = 10.0, trans_m: float = 0.2) -> list[list[Hypothesis]]:
+    """Hypotheses (best first) -> groups of mutually agreeing poses, each led by its best-scored member."""
+    out: list[list[Hypothesis]] = []
+    for h in ranked:
+        for g in out:
+            if agrees(g[0].transform_c, h.transform_c, rot_deg, trans_m):
+                g.append(h)
+                break
+        else:
+            out.append([h])
+    return out
+
+
+def rank_by_confidence(hyps: list[Hypothesis], confidence: Callable[[Hypothesis, int], float],
+                       rot_deg: float = 10.0, trans_m: float = 0.2) -> tuple[list[Hypothesis], float | None]:
+    """Rank by the calibrated confidence of each distinct pose instead of its fitness alone.
+
+    The hypotheses are ranked by score (``rank``) and grouped by agreement (``groups``); each group's leader
+    gets ``confidence(leader, group size)`` (service.pipeline.trust on the coarse pose, its support = the group
+    size); groups are ordered by it (then by score), members follow their leader. With one group nothing is
+    computed (every chain found the same pose): -> (ranked list, best confidence or None when not computed).
+    Why: fitness prefers any alignment that lays large surfaces onto each other (floor onto floor); the
+    calibrated features also weigh free-space violations, inlier counts and their extent."""
+    gs = groups(rank(hyps), rot_deg, trans_m)
+    if len(gs) < 2:
+        return [h for g in gs for h in g], None
+    conf = [confidence(g[0], len(g)) for g in gs]
+    order = sorted(range(len(gs)), key=lambda i: (-conf[i], -gs[i][0].score, gs[i][0].chain))
+    return [h for i in order for h in gs[i]], conf[order[0]]
 
 
 def ambiguity(ranked: list[Hypothesis], rot_deg: float = 10.0, trans_m: float = 0.2) -> float:

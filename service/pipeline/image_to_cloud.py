@@ -35,7 +35,7 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from service.errors import BadInput, ModelContractError
-from service.pipeline import DEFAULT_HYPOTHESES, Progress, RegistrationPipeline, _input_index, prepare_checked
+from service.pipeline import DEFAULT_HYPOTHESES, ESCALATE_HYPOTHESES, Progress, RegistrationPipeline, _input_index, prepare_checked
 from service.pipeline.ddim import DdimSchedule
 from service.pipeline.sampler import sample
 from service.pipeline.images import Intrinsics
@@ -306,14 +306,14 @@ class ImageToCloudPipeline:
                  depth: NDArray[np.integer] | None = None, depth_scale: float = 1000.0, *,
                  num_steps: int | None = None, seed: int = 0, num_hypotheses: int = DEFAULT_HYPOTHESES,
                  refine: bool = True, voxel_size: float | None = None,
-                 progress: Progress | None = None) -> ImageToCloudResult:
+                 progress: Progress | None = None, escalate_to: int | None = ESCALATE_HYPOTHESES) -> ImageToCloudResult:
         """image (H, W, 3) uint8, cloud (n, 3) metres, intrinsics of the image, optional depth (H, W) registered
         to the image (value / depth_scale = metres) -> ImageToCloudResult (T_cloud_to_camera)."""
         tick: Progress = progress or (lambda stage, done, total: None)
         cloud64 = np.asarray(cloud, np.float64)
         if depth is not None:
             return self._rgbd(image, cloud64, intrinsics, depth, depth_scale, num_steps, seed, num_hypotheses,
-                              refine, voxel_size, tick)
+                              refine, voxel_size, tick, escalate_to)
         if self.i2c is None:
             raise BadInput("this server registers images to clouds only with a depth map: send the 'depth' field "
                            "(16-bit PNG registered to the image); it has no RGB-only image-to-cloud model "
@@ -323,7 +323,7 @@ class ImageToCloudPipeline:
     # ---------------------------------------------------------------------------------------------- RGB-D
     def _rgbd(self, image: NDArray[np.uint8], cloud: F64, k: Intrinsics, depth: NDArray[np.integer],
               depth_scale: float, num_steps: int | None, seed: int, num_hypotheses: int, refine: bool,
-              voxel_size: float | None, tick: Progress) -> ImageToCloudResult:
+              voxel_size: float | None, tick: Progress, escalate_to: int | None = None) -> ImageToCloudResult:
         h, w = image.shape[:2]
         tick("backproject", 0, 1)
         t0 = time.perf_counter()
@@ -333,7 +333,8 @@ class ImageToCloudPipeline:
             raise BadInput(f"depth: only {len(pts)} valid pixels", field="depth")
         try:
             r = self.rigid.register(pts, cloud, num_steps=num_steps, seed=seed, voxel_size=voxel_size,
-                                    refine=refine, num_hypotheses=num_hypotheses, progress=tick)
+                                    refine=refine, num_hypotheses=num_hypotheses, progress=tick,
+                                    escalate_to=escalate_to)
         except BadInput as e:                                              # name the upload it came from
             if e.field == "source":
                 raise BadInput(e.detail.replace("source:", "depth (back-projected):", 1), field="depth") from None

@@ -4,7 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.pipeline.hypotheses import Hypothesis, agrees, ambiguity, pose_distance, rank, support
+from service.pipeline.hypotheses import (Hypothesis, agrees, ambiguity, groups, pose_distance, rank, rank_by_confidence,
+                                         support)
 from tests.conftest import random_rigid
 
 
@@ -55,3 +56,28 @@ def test_agreement_thresholds():
     assert agrees(np.eye(4), small_motion(9.9, 0.19), 10.0, 0.2)
     assert not agrees(np.eye(4), small_motion(10.5, 0.0), 10.0, 0.2)
     assert not agrees(np.eye(4), small_motion(0.0, 0.25), 10.0, 0.2)
+
+
+def test_groups_collect_agreeing_poses_under_the_best_scored():
+    hs = rank([hyp(np.eye(4), 0.5, 0), hyp(small_motion(90.0, 1.0), 0.9, 1), hyp(small_motion(2.0, 0.01), 0.7, 2)])
+    assert [[h.chain for h in g] for g in groups(hs)] == [[1], [2, 0]]
+
+
+def test_rank_by_confidence_orders_distinct_poses_by_their_confidence():
+    """Fitness prefers chain 1; the calibrated confidence of the other pose (chains 2 and 0 agree) is higher,
+    so that group leads, its members in score order; the callback sees each group's leader and size once."""
+    hs = [hyp(np.eye(4), 0.5, 0), hyp(small_motion(90.0, 1.0), 0.9, 1), hyp(small_motion(2.0, 0.01), 0.7, 2)]
+    seen = []
+
+    def conf(h, n):
+        seen.append((h.chain, n))
+        return {1: 0.2, 2: 0.8}[h.chain]
+    ranked, best = rank_by_confidence(hs, conf)
+    assert [h.chain for h in ranked] == [2, 0, 1] and best == 0.8
+    assert sorted(seen) == [(1, 1), (2, 2)]
+
+
+def test_rank_by_confidence_computes_nothing_when_all_agree():
+    hs = [hyp(small_motion(d, 0.0), 0.8 - 0.1 * k, k) for k, d in enumerate([0.0, 1.0, 2.0])]
+    ranked, best = rank_by_confidence(hs, lambda h, n: pytest.fail("no confidence needed"))
+    assert [h.chain for h in ranked] == [0, 1, 2] and best is None

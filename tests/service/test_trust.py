@@ -273,3 +273,40 @@ def test_http_response_carries_the_reasons():
         body = r.json()
         assert body["status"] == "failed" and body["trust_reasons"]
         assert set(body["trust_reasons"][0]) == {"feature", "value", "effect", "why"}
+
+
+def test_an_answer_that_is_not_ok_escalates_to_more_chains():
+    """The committed model: two different rooms are not ok after 3 chains, so 5 more run (8 hypotheses, chains
+    0..7, the timings add up); with escalate_to=None it stays at 3; a right answer never escalates."""
+    from models.data.synthetic import make_scene_fragments
+    from service.pipeline import ESCALATE_HYPOTHESES, RegistrationPipeline
+    from tests.conftest import TRAINED
+    if not (TRAINED / "calibration.json").exists():
+        pytest.skip(f"no trained, calibrated artifacts at {TRAINED}")
+    pipe = RegistrationPipeline.load(TRAINED, threads=2)
+    a, b = make_scene_fragments(50_010)[0].points, make_scene_fragments(50_011)[1].points
+    r = pipe.register(a, b)
+    assert r.status != "ok" and ESCALATE_HYPOTHESES == 8
+    assert sorted(h.chain for h in r.hypotheses) == list(range(8))
+    assert r.timings_ms["total"] >= r.timings_ms["chains"] + r.timings_ms["refine"]
+    fixed = pipe.register(a, b, escalate_to=None)
+    assert sorted(h.chain for h in fixed.hypotheses) == [0, 1, 2]
+    ok = pipe.register(a, a)
+    assert ok.status == "ok" and len(ok.hypotheses) == 3
+
+
+def test_http_escalates_only_when_the_request_names_no_k(monkeypatch):
+    from service.pipeline import RegistrationPipeline
+    from tests.conftest import GOLDEN, make_client
+    from tests.service.test_api import ply_bytes
+    seen = []
+    orig = RegistrationPipeline.register
+    monkeypatch.setattr(RegistrationPipeline, "register",
+                        lambda self, *a, **k: seen.append((k["num_hypotheses"], k["escalate_to"])) or orig(self, *a, **k))
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-1, 1, (3000, 3))
+    files = {"source": ("s.ply", ply_bytes(pts)), "target": ("t.ply", ply_bytes(pts))}
+    for client in make_client(GOLDEN, min_points=10, ort_threads=1):
+        assert client.post("/register", files=files, data={"num_steps": "1"}).status_code == 200
+        assert client.post("/register", files=files, data={"num_steps": "1", "num_hypotheses": "2"}).status_code == 200
+    assert seen == [(3, 8), (2, None)]
