@@ -170,6 +170,7 @@ class RegistrationPipeline:
         self.threads = max(1, int(threads))
         # the K DDIM chains run side by side, one per core, each denoiser call on threads // workers cores
         self.chain_workers = max(1, min(self.threads, DEFAULT_HYPOTHESES))
+        self.confidence_ranking = True     # False: by fitness alone, the earlier ranking (bench/escalation.py)
         method = icp_method(self.config.get("pose", {}))
         if method not in ICP_METHODS:
             raise ModelContractError(f"manifest pose.icp_method {method!r}: this service knows {list(ICP_METHODS)}")
@@ -347,7 +348,7 @@ class RegistrationPipeline:
         competes as one more hypothesis under the fitness ranking (it has no correspondences for the trust
         features); without a calibration the ranking is by fitness."""
         t0 = time.perf_counter()
-        if init_c is not None or self.calibration is None:
+        if init_c is not None or self.calibration is None or not self.confidence_ranking:
             extra = []
             if init_c is not None:                      # the caller's guess competes as one more hypothesis
                 score, _ = fitness_rmse(score_pts, ref_tree, init_c, 2.0 * vs)

@@ -293,6 +293,10 @@ def test_an_answer_that_is_not_ok_escalates_to_more_chains():
     assert sorted(h.chain for h in fixed.hypotheses) == [0, 1, 2]
     ok = pipe.register(a, a)
     assert ok.status == "ok" and len(ok.hypotheses) == 3
+    pipe.confidence_ranking = False                       # the earlier ranking: by fitness alone
+    by_fitness = pipe.register(a, b, escalate_to=None)
+    scores = [h.score for h in by_fitness.hypotheses]
+    assert scores == sorted(scores, reverse=True)
 
 
 def test_http_escalates_only_when_the_request_names_no_k(monkeypatch):
