@@ -79,6 +79,8 @@ bench: install-dev                ## every benchmark, as the committed bench/res
 	$(BIN)/python bench/icp_methods.py --threads 1
 	$(BIN)/python bench/icp_stop.py
 	$(BIN)/python bench/rgbd_hypotheses.py
+	$(BIN)/python bench/escalation.py --threads 1
+	$(BIN)/python bench/real_timing.py
 	$(BIN)/python bench/readme_examples.py
 	$(BIN)/python bench/report.py
 
