@@ -1,10 +1,11 @@
 """Pose hypotheses from independent diffusion samples, their ranking and the ambiguity score.
 
 Diff-Reg samples a distribution over matching matrices: each DDIM chain starts from its own x_T and can end
-in a different mode (on a symmetric room, the mirrored alignment is one). K chains give K poses. We rank
-them by Open3D-style fitness of the coarse (pre-ICP) pose on the fine clouds, which separates right from
-wrong alignments far better than the RANSAC inlier count (measured on the real 3DMatch pair: 0.82 vs
-0.15). Pure NumPy, no I/O.
+in a different mode (on a symmetric room, the mirrored alignment is one). K chains give K poses. ``rank``
+orders them by Open3D-style fitness of the coarse (pre-ICP) pose on the fine clouds, which separates right
+from wrong alignments far better than the RANSAC inlier count (measured on the real 3DMatch pair: 0.82 vs
+0.15); ``rank_by_confidence`` orders distinct poses by a calibrated confidence the caller computes (the
+pipeline's default, README "Hypotheses and ambiguity"). Pure NumPy, no I/O.
 
 ``ambiguity`` in [0, 1]: the share of the total hypothesis score held by hypotheses that *disagree* with the
 best one (rotation > ``rot_deg`` or translation > ``trans_m`` apart). 0: every chain found the same pose;
