@@ -354,11 +354,16 @@ Call = Callable[[CancelToken], AnyResult]
 UNIT_M = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 
 
-def _check_limits(opts: RegisterOptions, settings: Settings) -> None:
+def _budget(opts: RegisterOptions, settings: Settings) -> tuple[int, int | None, float]:
+    """Check the request's num_steps / num_hypotheses against the limits (422) -> (K chains, the K to escalate
+    to or None, timeout in seconds). A K the caller names is kept: escalation is for requests that name none."""
     if opts.num_steps is not None and opts.num_steps > settings.max_num_steps:
         raise BadInput(f"num_steps {opts.num_steps} exceeds the limit {settings.max_num_steps}")
     if opts.num_hypotheses is not None and opts.num_hypotheses > settings.max_hypotheses:
         raise BadInput(f"num_hypotheses {opts.num_hypotheses} exceeds the limit {settings.max_hypotheses}")
+    k_hyp = opts.num_hypotheses or settings.default_hypotheses
+    escalate = None if opts.num_hypotheses else settings.escalate_hypotheses
+    return k_hyp, escalate, opts.timeout_ms / 1000.0 if opts.timeout_ms else settings.request_timeout_s
 
 
 def _prepare_image_to_cloud(request: Request, inp: ImageToCloudInputs, settings: Settings
@@ -375,10 +380,7 @@ def _prepare_image_to_cloud(request: Request, inp: ImageToCloudInputs, settings:
     w = scale_warning(cloud)
     if w:
         warnings.append(f"cloud: {w}")
-    _check_limits(opts, settings)
-    k_hyp = opts.num_hypotheses or settings.default_hypotheses
-    escalate = None if opts.num_hypotheses else settings.escalate_hypotheses   # a K the caller names is kept
-    timeout_s = opts.timeout_ms / 1000.0 if opts.timeout_ms else settings.request_timeout_s
+    k_hyp, escalate, timeout_s = _budget(opts, settings)
     f_m = UNIT_M[opts.units]
     depth_scale = 1000.0 if opts.depth_scale is None else float(opts.depth_scale)
 
@@ -408,13 +410,7 @@ async def _prepare_call(request: Request) -> tuple[AnyPipeline, Call, RegisterOp
         w = scale_warning(pts)
         if w:
             warnings.append(f"{name}: {w}")
-    if opts.num_steps is not None and opts.num_steps > settings.max_num_steps:
-        raise BadInput(f"num_steps {opts.num_steps} exceeds the limit {settings.max_num_steps}")
-    if opts.num_hypotheses is not None and opts.num_hypotheses > settings.max_hypotheses:
-        raise BadInput(f"num_hypotheses {opts.num_hypotheses} exceeds the limit {settings.max_hypotheses}")
-    k_hyp = opts.num_hypotheses or settings.default_hypotheses
-    escalate = None if opts.num_hypotheses else settings.escalate_hypotheses   # a K the caller names is kept
-    timeout_s = opts.timeout_ms / 1000.0 if opts.timeout_ms else settings.request_timeout_s
+    k_hyp, escalate, timeout_s = _budget(opts, settings)
 
     f_m = UNIT_M[opts.units]
     if isinstance(pipeline, NonRigidPipeline):

@@ -274,7 +274,8 @@ class RegistrationPipeline:
         hyps: list[Hypothesis] = [o[0] for o in outs]
         k_final = max(k_hyp, int(escalate_to or 0))
         while True:                    # once, or twice when the answer of the first K chains is not "ok"
-            ranked, _ = self._rank(hyps, src, src_f, ref_f, src_tree, ref_tree, vs, score_pts, init_c, timer)
+            with timer("rank"):
+                ranked = self._rank(hyps, src, src_f, ref_f, src_tree, ref_tree, vs, score_pts, init_c)
             best = ranked[0]
             chains = [h for h in ranked if h.chain >= 0]
             transform_c, corr = best.transform_c, chains[0].correspondences
@@ -298,9 +299,8 @@ class RegistrationPipeline:
             if k_final <= k_hyp or init_c is not None or status in (None, "ok"):
                 break
             total_steps = k_final * schedule.num_steps                  # escalate: chains k_hyp .. k_final - 1
-            t0 = time.perf_counter()
-            more = _map(run_chain, range(k_hyp, k_final), min(self.chain_workers, k_final - k_hyp))
-            timer.ms["chains"] = round(timer.ms["chains"] + (time.perf_counter() - t0) * 1000.0, 2)
+            with timer("chains"):
+                more = _map(run_chain, range(k_hyp, k_final), min(self.chain_workers, k_final - k_hyp))
             outs += more
             hyps += [o[0] for o in more]
             k_hyp = k_final
@@ -343,22 +343,18 @@ class RegistrationPipeline:
 
     def _rank(self, hyps: list[Hypothesis], src: CloudInputs, src_f: NDArray[np.float64], ref_f: NDArray[np.float64],
               src_tree: cKDTree, ref_tree: cKDTree, vs: float, score_pts: NDArray[np.float64],
-              init_c: NDArray[np.float64] | None, timer: _Timer) -> tuple[list[Hypothesis], float | None]:
-        """Chains' hypotheses -> (ranked, confidence of the best when computed). With a prior init the guess
-        competes as one more hypothesis under the fitness ranking (it has no correspondences for the trust
-        features); without a calibration the ranking is by fitness."""
-        t0 = time.perf_counter()
+              init_c: NDArray[np.float64] | None) -> list[Hypothesis]:
+        """Chains' hypotheses -> ranked, best first. With a prior init the guess competes as one more
+        hypothesis under the fitness ranking (it has no correspondences for the trust features); without a
+        calibration the ranking is by fitness."""
         if init_c is not None or self.calibration is None or not self.confidence_ranking:
             extra = []
             if init_c is not None:                      # the caller's guess competes as one more hypothesis
                 score, _ = fitness_rmse(score_pts, ref_tree, init_c, 2.0 * vs)
                 extra = [Hypothesis(init_c, score, 0.0, 0, -1, np.zeros((0, 3)), np.zeros(0, bool), [], 0.0)]
-            out: tuple[list[Hypothesis], float | None] = (rank(hyps + extra), None)
-        else:
-            out = rank_by_confidence(hyps, lambda h, n: self._confidence(h, n, len(hyps), src, src_f, ref_f,
-                                                                          src_tree, ref_tree, vs, score_pts))
-        timer.ms["rank"] = round(timer.ms.get("rank", 0.0) + (time.perf_counter() - t0) * 1000.0, 2)
-        return out
+            return rank(hyps + extra)
+        return rank_by_confidence(hyps, lambda h, n: self._confidence(h, n, len(hyps), src, src_f, ref_f,
+                                                                       src_tree, ref_tree, vs, score_pts))[0]
 
     def info(self) -> dict[str, Any]:
         return self.manifest.info()

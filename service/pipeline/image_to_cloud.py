@@ -35,7 +35,8 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from service.errors import BadInput, ModelContractError
-from service.pipeline import DEFAULT_HYPOTHESES, ESCALATE_HYPOTHESES, Progress, RegistrationPipeline, _input_index, prepare_checked
+from service.pipeline import (DEFAULT_HYPOTHESES, ESCALATE_HYPOTHESES, Progress, RegistrationPipeline, _input_index,
+                              prepare_checked)
 from service.pipeline.ddim import DdimSchedule
 from service.pipeline.sampler import sample
 from service.pipeline.images import Intrinsics
@@ -323,7 +324,7 @@ class ImageToCloudPipeline:
     # ---------------------------------------------------------------------------------------------- RGB-D
     def _rgbd(self, image: NDArray[np.uint8], cloud: F64, k: Intrinsics, depth: NDArray[np.integer],
               depth_scale: float, num_steps: int | None, seed: int, num_hypotheses: int, refine: bool,
-              voxel_size: float | None, tick: Progress, escalate_to: int | None = None) -> ImageToCloudResult:
+              voxel_size: float | None, tick: Progress, escalate_to: int | None) -> ImageToCloudResult:
         h, w = image.shape[:2]
         tick("backproject", 0, 1)
         t0 = time.perf_counter()
