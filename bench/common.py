@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+import sys
 from pathlib import Path
 from typing import Any, Callable
 
@@ -17,6 +18,14 @@ def load_average() -> list[float] | None:
     """1, 5, 15-minute load averages (None where the OS has none): recorded at a bench's end, because times
     measured while other work shared the cores are pessimistic."""
     return [round(x, 2) for x in os.getloadavg()] if hasattr(os, "getloadavg") else None
+
+
+def run_meta(manifest: Any, **fields: Any) -> dict[str, Any]:
+    """A results file's ``meta``: the model (a ModelManifest), the given fields, then machine, Python, load
+    average at the end and the command line that made it (``python bench/<script> <args>``)."""
+    return {"model": manifest.model_name, "version": manifest.version, **fields, "machine": machine(),
+            "python": platform.python_version(), "load_average_at_end": load_average(),
+            "command": f"python bench/{Path(sys.argv[0]).name} " + " ".join(sys.argv[1:])}
 
 
 def pyplot() -> Any | None:

@@ -14,7 +14,6 @@ failed / ok, the share escalated, median time per pair.
 from __future__ import annotations
 
 import argparse
-import platform
 import sys
 import time
 from pathlib import Path
@@ -25,7 +24,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.common import load_average, machine, write_results  # noqa: E402
+from bench.common import run_meta, write_results  # noqa: E402
 from bench.compare_models import train_range_pairs  # noqa: E402
 from bench.rigid import RRE_MAX, RTE_MAX, errors  # noqa: E402
 from models.data.trust_pairs import trust_pairs  # noqa: E402
@@ -79,10 +78,7 @@ def main() -> None:
                                     "median_time_s": float(np.median(times))}
             print(split, name, summary[split][name], flush=True)
     pipe.confidence_ranking = True
-    meta = {"model": pipe.manifest.model_name, "version": pipe.manifest.version, "ort_threads": args.threads,
-            "machine": machine(), "python": platform.python_version(), "load_average_at_end": load_average(),
-            "criteria": f"RRE < {RRE_MAX} deg and RTE < {RTE_MAX} m",
-            "command": "python bench/escalation.py " + " ".join(sys.argv[1:])}
+    meta = run_meta(pipe.manifest, ort_threads=args.threads, criteria=f"RRE < {RRE_MAX} deg and RTE < {RTE_MAX} m")
     write_results({"summary": summary, "per_pair": per_pair, "meta": meta}, args.out)
 
 

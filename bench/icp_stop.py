@@ -11,7 +11,6 @@ translation, and the largest displacement of a source point between them).
 from __future__ import annotations
 
 import argparse
-import platform
 import sys
 from pathlib import Path
 from typing import Any
@@ -23,7 +22,7 @@ sys.path.insert(0, str(ROOT))
 
 import service.pipeline as sp  # noqa: E402
 import service.pipeline.pose as pose  # noqa: E402
-from bench.common import load_average, machine, write_results  # noqa: E402
+from bench.common import run_meta, write_results  # noqa: E402
 from bench.rigid import REAL, real_pairs  # noqa: E402
 from service.pipeline import RegistrationPipeline  # noqa: E402
 from service.pipeline.hypotheses import pose_distance  # noqa: E402
@@ -78,10 +77,7 @@ def main() -> None:
     summary["fewer_iterations"] = [int(np.min(d := [r["to_1um"]["icp_iterations"] - r["default_stop"]["icp_iterations"]
                                                     for r in rows])), int(np.max(d))]
     print(summary)
-    meta = {"model": pipe.manifest.model_name, "version": pipe.manifest.version, "pairs": len(rows),
-            "icp_tolerance_voxels": default_tol, "ort_threads": args.threads, "machine": machine(),
-            "python": platform.python_version(), "load_average_at_end": load_average(),
-            "command": "python bench/icp_stop.py " + " ".join(sys.argv[1:])}
+    meta = run_meta(pipe.manifest, pairs=len(rows), icp_tolerance_voxels=default_tol, ort_threads=args.threads)
     write_results({"summary": summary, "per_pair": rows, "meta": meta}, args.out)
 
 

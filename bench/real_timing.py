@@ -12,7 +12,6 @@ ok), in process from parsed points, as bench/rigid.py; Open3D as bench/rigid.py'
 from __future__ import annotations
 
 import argparse
-import platform
 import sys
 from pathlib import Path
 from typing import Any
@@ -22,7 +21,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.common import load_average, machine, write_results  # noqa: E402
+from bench.common import run_meta, write_results  # noqa: E402
 from bench.rigid import REAL, real_pairs, run_diffreg, run_open3d  # noqa: E402
 from service.pipeline import DEFAULT_HYPOTHESES, RegistrationPipeline  # noqa: E402
 from service.settings import DEFAULT_MODEL_DIR  # noqa: E402
@@ -57,9 +56,7 @@ def main() -> None:
                                                   for r in rows))
     summary["pairs"] = len(rows)
     print(summary)
-    meta = {"model": pipe.manifest.model_name, "version": pipe.manifest.version, "runs_per_pair": args.runs,
-            "ort_threads": args.threads, "machine": machine(), "python": platform.python_version(),
-            "load_average_at_end": load_average(), "command": "python bench/real_timing.py " + " ".join(sys.argv[1:])}
+    meta = run_meta(pipe.manifest, runs_per_pair=args.runs, ort_threads=args.threads)
     write_results({"summary": summary, "per_pair": rows, "meta": meta}, args.out)
 
 

@@ -11,7 +11,6 @@ in process (no HTTP); recall is RMSE < 0.1 m over the cloud points, time the pip
 from __future__ import annotations
 
 import argparse
-import platform
 import sys
 import time
 from pathlib import Path
@@ -22,7 +21,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.common import load_average, machine, write_results  # noqa: E402
+from bench.common import run_meta, write_results  # noqa: E402
 from bench.image_to_cloud import RMSE_MAX, pose_errors, synthetic_cases  # noqa: E402
 from models.data.rgbd import TRAIN_SEEDS  # noqa: E402
 from service.pipeline import RegistrationPipeline  # noqa: E402
@@ -64,11 +63,8 @@ def main() -> None:
                         "median_time_s": float(np.median([v[key]["time_s"] for v in per_view])),
                         f"gained_vs_{base}": int((ok & ~ok0).sum()), f"lost_vs_{base}": int((~ok & ok0).sum())}
         print(key, summary[key])
-    meta = {"model": pipe.rigid.manifest.model_name, "version": pipe.rigid.manifest.version,
-            "views": f"models.data.rgbd.TRAIN_SEEDS[{args.first}:{args.first + args.views}]",
-            "ort_threads": args.threads, "machine": machine(), "python": platform.python_version(),
-            "load_average_at_end": load_average(), "criteria": f"RMSE < {RMSE_MAX} m over the cloud points",
-            "command": "python bench/rgbd_hypotheses.py " + " ".join(sys.argv[1:])}
+    meta = run_meta(pipe.rigid.manifest, views=f"models.data.rgbd.TRAIN_SEEDS[{args.first}:{args.first + args.views}]",
+                    ort_threads=args.threads, criteria=f"RMSE < {RMSE_MAX} m over the cloud points")
     write_results({"summary": summary, "per_view": per_view, "meta": meta}, args.out)
 
 
