@@ -38,11 +38,12 @@ test-all: install-dev
 
 train: install-dev                ## regenerate data, train the committed model (about 2 h on 2 cores), two phases:
 	$(BIN)/python -m models.train --name pc2pc --steps 6000 --out runs/pc2pc
-	$(BIN)/python -m models.train --name pc2pc-ft --init runs/pc2pc/last.pt --steps 9000 --lr 6e-4 --val-every 3000
+	$(BIN)/python -m models.train --name pc2pc-ft --init runs/pc2pc/last.pt --steps 9000 --lr 6e-4 --val-every 3000 \
+	  --overwrite
 
 train-nonrigid: install-dev       ## mode=nonrigid: generate 600 deforming sequences, train from the rigid checkpoint
 	$(BIN)/python -m models.train --variant nonrigid --init $(CKPT) --steps 5000 --scenes 600 --lr 6e-4 \
-	  --warmup 200 --val-every 1000 --val-steps 1 --rollout 0.5
+	  --warmup 200 --val-every 1000 --val-steps 1 --rollout 0.5 --overwrite
 
 export-nonrigid: install-dev      ## non-rigid checkpoint -> artifacts/diffreg-nonrigid-0.1.0 (S=1, tuned threshold)
 	$(BIN)/python export/export_onnx.py --checkpoint models/checkpoints/diffreg-nonrigid-0.1.0.pt \
@@ -50,15 +51,16 @@ export-nonrigid: install-dev      ## non-rigid checkpoint -> artifacts/diffreg-n
 
 train-i2c: install-dev            ## mode=image_to_cloud RGB-only model: 3,000 rendered RGB-D samples, train from scratch
 	$(BIN)/python -m models.train_i2c --threads 1 --steps 6000 --samples 3000 --nce-weight 1.0 --aux-weight 1.0 \
-	  --val-every 1500 --ckpt-every 250
+	  --val-every 1500 --ckpt-every 250 --overwrite
 
 export-i2c: install-dev           ## i2c checkpoint -> artifacts/diffreg-i2c-0.1.0
 	$(BIN)/python export/export_i2c.py --checkpoint models/checkpoints/diffreg-i2c-0.1.0.pt --out artifacts/diffreg-i2c-0.1.0
 
-export: install-dev               ## checkpoint -> ONNX graphs + manifest (with parity check) + calibration
+export: install-dev               ## checkpoint -> ONNX graphs + manifest (with parity check) + calibration (2 fits)
 	$(BIN)/python export/export_onnx.py --checkpoint $(CKPT) --out $(MODEL) \
 	  --set pose.ransac_iterations=50000 --set pose.min_confidence=0.0 --set diffusion.num_inference_steps=1
-	$(BIN)/python export/calibrate.py --model-dir $(MODEL)
+	$(BIN)/python export/calibrate.py --model-dir $(MODEL) --threads 1
+	$(BIN)/python export/calibrate.py --model-dir $(MODEL) --threads 1 --collect-with $(MODEL)/calibration.json
 
 golden: install-dev               ## regenerate the tiny golden test artifacts (review the diff like code)
 	$(BIN)/python export/export_onnx.py --tiny-random --out tests/golden/tiny

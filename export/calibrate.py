@@ -7,6 +7,14 @@ from scenes of the training seed range (models.data.synthetic.TRAIN_SEEDS, start
 the scenes the network was trained on; never the held-out TEST_SEEDS), 20 % of them from two different
 scenes, labels each answer correct (RRE < 15 deg, RTE < 0.3 m) or not, and fits
 service.pipeline.trust.Calibration. bench/trust.py measures the result on held-out pairs.
+
+The service's answers depend on the calibration itself (hypotheses are ranked by calibrated confidence, and an
+answer that is not "ok" escalates to more chains), so a fit on answers collected without one describes a
+different pipeline. ``--collect-with <calibration.json>`` collects the answers as the service gives them with
+that calibration loaded (ranking + escalation) and refits on those: one fixed-point step from the previous fit.
+
+    python export/calibrate.py --model-dir artifacts/diffreg-pc2pc-0.2.0 --threads 1 \
+        --collect-with artifacts/diffreg-pc2pc-0.2.0/calibration.json
 """
 from __future__ import annotations
 
@@ -38,14 +46,18 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--l2", type=float, default=1e-2, help="L2 penalty of the logistic regression")
     ap.add_argument("--folds", type=int, default=5, help="folds (by scene) for Platt scaling and the thresholds")
+    ap.add_argument("--collect-with", type=Path, default=None,
+                    help="calibration.json loaded while collecting the answers (the service's confidence ranking and "
+                         "escalation); default: none (fitness ranking, no escalation)")
     ap.add_argument("--rows-out", type=Path, default=None,
                     help="also write every pair's name, label and trust features here (JSON), for feature studies "
                          "without re-running the pipeline")
     args = ap.parse_args()
     from tqdm import tqdm
     assert args.first_seed in TRAIN_SEEDS
-    # fit from the raw features: no calibration loaded (an old one may not even have today's features)
-    pipe = RegistrationPipeline(ModelManifest.load(args.model_dir), args.threads, None)
+    # fit from the raw features; a calibration only steers which answer is given (--collect-with)
+    collect_cal = Calibration.load(args.collect_with) if args.collect_with is not None else None
+    pipe = RegistrationPipeline(ModelManifest.load(args.model_dir), args.threads, collect_cal)
     rng = np.random.default_rng(7)
     pairs = trust_pairs(range(args.first_seed, TRAIN_SEEDS.stop), args.pairs, args.non_overlap, rng)
     rows, labels = [], []
@@ -58,6 +70,8 @@ def main() -> None:
             "correct": int(sum(labels)), "first_scene_seed": args.first_seed,
             "seed_range": "training (models.data.synthetic.TRAIN_SEEDS)", "model_version": pipe.manifest.version,
             "icp_method": icp_method(pipe.config["pose"]),
+            "collected_with": None if collect_cal is None else {
+                "thresholds": collect_cal.thresholds, "fit_on": collect_cal.meta.get("command")},
             "command": "python export/calibrate.py " + " ".join(sys.argv[1:]), "fit_seconds": round(time.time() - t0)}
     if args.rows_out is not None:
         args.rows_out.parent.mkdir(parents=True, exist_ok=True)

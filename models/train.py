@@ -161,6 +161,26 @@ def save_checkpoint(path: Path, model: nn.Module, opt: torch.optim.Optimizer, st
     os.replace(tmp, path)
 
 
+def final_checkpoint(out: Path, cfg: Any, overwrite: bool) -> Path:
+    """Where the run's final checkpoint goes (<out>/<model>-<version>.pt). Checked before training starts: an
+    existing file (such as the committed checkpoint under models/checkpoints) is only replaced with --overwrite,
+    so an experiment cannot silently overwrite the model the artifacts were exported from."""
+    final = out / f"{cfg.model_name}-{cfg.version}.pt"
+    if final.exists() and not overwrite:
+        raise SystemExit(f"{final} exists: pass --out <folder> for an experiment, or --overwrite to replace it")
+    return final
+
+
+def publish_checkpoint(last: Path, final: Path) -> None:
+    """runs/<name>/last.pt -> the final checkpoint (weights, step and config; no optimiser), atomically."""
+    final.parent.mkdir(parents=True, exist_ok=True)
+    ck = torch.load(last, map_location="cpu", weights_only=False)
+    tmp = final.with_suffix(".tmp")
+    torch.save({"model": ck["model"], "step": ck["step"], "config": ck["config"]}, tmp)
+    os.replace(tmp, final)
+    print(f"wrote {final}")
+
+
 def warmup_cosine_lr(step: int, lr: float, warmup: int, total: int) -> float:
     """Linear warm-up over ``warmup`` steps, then a cosine decay to ~0 at ``total`` (+ a 1e-5 floor)."""
     if step < warmup:
@@ -198,6 +218,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: cores / world size)")
     ap.add_argument("--cache", type=Path, default=ROOT / "cache")
     ap.add_argument("--out", type=Path, default=ROOT / "models" / "checkpoints", help="final checkpoint folder")
+    ap.add_argument("--overwrite", action="store_true", help="replace an existing final checkpoint in --out")
     ap.add_argument("--tiny", action="store_true", help="tiny config (smoke tests)")
     args = ap.parse_args(argv)
 
@@ -217,6 +238,7 @@ def main(argv: list[str] | None = None) -> None:
     else:
         cfg = nonrigid_config() if args.variant == "nonrigid" else DiffRegConfig()
     run_dir = ROOT / "runs" / (args.name or args.variant)
+    final = final_checkpoint(args.out, cfg, args.overwrite)
 
     # data: rank 0 builds the cache, the others wait for it
     train_seeds = range(TRAIN_SEEDS.start, TRAIN_SEEDS.start + args.scenes)
@@ -303,11 +325,7 @@ def main(argv: list[str] | None = None) -> None:
                 log.write(json.dumps({"step": step + 1, "val": metrics}) + "\n")
                 log.flush()
     if rank == 0:
-        final = args.out / f"{cfg.model_name}-{cfg.version}.pt"
-        args.out.mkdir(parents=True, exist_ok=True)
-        ck = torch.load(last, map_location="cpu", weights_only=False)
-        torch.save({"model": ck["model"], "step": ck["step"], "config": ck["config"]}, final)  # no optimiser
-        print(f"wrote {final}")
+        publish_checkpoint(last, final)
     if world > 1:
         dist.destroy_process_group()
 

@@ -50,7 +50,8 @@ from models.i2c import DiffRegI2C, image_tensor
 from models.losses import matching_nce
 from models.schedule import alpha_bar_schedule, inference_timesteps
 from models.sinkhorn import sinkhorn_plan
-from models.train import load_model as load_variant, save_checkpoint, warmup_cosine_lr  # shared with the 3-D variants
+from models.train import final_checkpoint, load_model as load_variant, publish_checkpoint, save_checkpoint, \
+    warmup_cosine_lr  # shared with the 3-D variants
 from service.pipeline.pose import extract_correspondences, rotation_error_deg
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -406,6 +407,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--workers", type=int, default=1, help="processes building the sample cache")
     ap.add_argument("--cache", type=Path, default=ROOT / "cache")
     ap.add_argument("--out", type=Path, default=ROOT / "models" / "checkpoints", help="final checkpoint folder")
+    ap.add_argument("--overwrite", action="store_true", help="replace an existing final checkpoint in --out")
     ap.add_argument("--tiny", action="store_true", help="tiny config (smoke tests)")
     args = ap.parse_args(argv)
 
@@ -414,6 +416,7 @@ def main(argv: list[str] | None = None) -> None:
     cfg = tiny_i2c_config() if args.tiny else i2c_config()
     freeze = not args.train_points
     run_dir = ROOT / "runs" / args.name
+    final = final_checkpoint(args.out, cfg, args.overwrite)
     im = cfg.image
     files = build_cache(range(TRAIN_SEEDS.start, TRAIN_SEEDS.start + args.samples), im.width, im.height, im.stride,
                         cfg.matching.gt_radius, cfg.preprocess, args.cache / "i2c-train", workers=args.workers,
@@ -479,11 +482,7 @@ def main(argv: list[str] | None = None) -> None:
             bar.write(f"step {step + 1}: validation {json.dumps({k: round(v, 4) for k, v in metrics.items()})}")
             log.write(json.dumps({"step": step + 1, "val": metrics}) + "\n")
             log.flush()
-    final = args.out / f"{cfg.model_name}-{cfg.version}.pt"
-    args.out.mkdir(parents=True, exist_ok=True)
-    ck = torch.load(last, map_location="cpu", weights_only=False)
-    torch.save({"model": ck["model"], "step": ck["step"], "config": ck["config"]}, final)   # no optimiser
-    print(f"wrote {final}")
+    publish_checkpoint(last, final)
 
 
 if __name__ == "__main__":

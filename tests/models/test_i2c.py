@@ -186,7 +186,8 @@ def test_cli_trains_checkpoints_and_resumes(tmp_path: Path, cache: Path) -> None
             "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "out")]
     try:
         subprocess.run(base + ["--steps", "3"], cwd=ROOT, check=True, capture_output=True, timeout=300)
-        subprocess.run(base + ["--steps", "5", "--resume"], cwd=ROOT, check=True, capture_output=True, timeout=300)
+        subprocess.run(base + ["--steps", "5", "--resume", "--overwrite"], cwd=ROOT, check=True, capture_output=True,
+                       timeout=300)
         ck = torch.load(tmp_path / "out" / "diffreg-i2c-tiny-0.0.0.pt", weights_only=False)
         assert ck["step"] == 5 and "optimizer" not in ck and ck["config"]["variant"] == "i2c"
         lines = [json.loads(x) for x in (ROOT / "runs" / name / "log.jsonl").read_text().splitlines()]

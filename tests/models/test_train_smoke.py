@@ -16,8 +16,12 @@ def test_tiny_training_runs_and_resumes(tmp_path: Path) -> None:
     base = [sys.executable, "-m", "models.train", "--tiny", "--name", f"smoke-{tmp_path.name}", "--scenes", "2",
             "--val-every", "1000", "--ckpt-every", "5", "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "out")]
     subprocess.run(base + ["--steps", "6"], cwd=ROOT, check=True, capture_output=True, timeout=600)
-    subprocess.run(base + ["--steps", "10", "--resume"], cwd=ROOT, check=True, capture_output=True, timeout=600)
     run = ROOT / "runs" / f"smoke-{tmp_path.name}"
+    # the final checkpoint exists now: a second run refuses before any training unless told to replace it
+    again = subprocess.run(base + ["--steps", "10", "--resume"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert again.returncode != 0 and "--overwrite" in again.stderr
+    subprocess.run(base + ["--steps", "10", "--resume", "--overwrite"], cwd=ROOT, check=True, capture_output=True,
+                   timeout=600)
     try:
         import torch
         ck = torch.load(tmp_path / "out" / "diffreg-pc2pc-tiny-0.0.0.pt", weights_only=False)

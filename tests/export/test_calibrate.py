@@ -1,0 +1,96 @@
+"""export/calibrate.py: which pipeline collects the answers (--collect-with) and what the fit records.
+
+The pipeline is replaced by a stand-in that returns fixed trust features, so this checks the script's plumbing
+in a second; the trust model itself is tested in tests/service/test_trust.py and measured by bench/trust.py."""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+
+import export.calibrate as calibrate  # noqa: E402
+from service.pipeline.trust import FEATURES, Calibration  # noqa: E402
+
+
+class _Result:
+    def __init__(self, features: dict[str, float]) -> None:
+        self.trust_features = features
+        self.transformation = np.eye(4)
+
+
+def _pairs(n: int) -> list[dict[str, Any]]:
+    rng = np.random.default_rng(0)
+    out = []
+    for i in range(n):
+        overlapping = i % 5 != 0
+        out.append({"name": f"scene{50_000 + i // 2}" + ("" if overlapping else f"-vs-scene{50_001 + i // 2}"),
+                    "src": rng.normal(size=(10, 3)), "ref": rng.normal(size=(10, 3)),
+                    # half of the overlapping pairs have the identity (the stand-in's answer) as ground truth
+                    "gt": (np.eye(4) if i % 2 else np.diag([1.0, -1.0, -1.0, 1.0])) if overlapping else None,
+                    "overlap": 0.5 if overlapping else 0.0, "overlapping": overlapping})
+    return out
+
+
+@pytest.fixture
+def stand_in(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> dict[str, Any]:
+    seen: dict[str, Any] = {}
+
+    class Pipeline:
+        def __init__(self, manifest: Any, threads: int, calibration: Calibration | None) -> None:
+            seen["calibration"] = calibration
+            self.manifest = manifest
+            self.config = {"pose": {}}
+
+        def register(self, src: np.ndarray, ref: np.ndarray, seed: int = 0) -> _Result:
+            rng = np.random.default_rng(len(seen.setdefault("calls", [])))
+            seen["calls"].append(1)
+            return _Result({k: float(rng.normal()) for k in FEATURES})
+
+    class Manifest:
+        version = "0.0.0"
+
+        @staticmethod
+        def load(path: Path) -> "Manifest":
+            return Manifest()
+
+    monkeypatch.setattr(calibrate, "RegistrationPipeline", Pipeline)
+    monkeypatch.setattr(calibrate, "ModelManifest", Manifest)
+    monkeypatch.setattr(calibrate, "trust_pairs", lambda seeds, n, frac, rng: _pairs(n))
+    seen["dir"] = tmp_path
+    return seen
+
+
+def _run(monkeypatch: pytest.MonkeyPatch, *args: str) -> None:
+    monkeypatch.setattr(sys, "argv", ["calibrate.py", *args])
+    calibrate.main()
+
+
+def test_without_collect_with_the_answers_come_from_an_uncalibrated_pipeline(
+        stand_in: dict[str, Any], monkeypatch: pytest.MonkeyPatch) -> None:
+    d = stand_in["dir"]
+    _run(monkeypatch, "--model-dir", str(d), "--pairs", "40", "--folds", "2", "--threads", "1")
+    assert stand_in["calibration"] is None and len(stand_in["calls"]) == 40
+    cal = json.loads((d / "calibration.json").read_text())
+    assert cal["meta"]["collected_with"] is None and cal["meta"]["pairs"] == 40
+
+
+def test_collect_with_loads_that_calibration_into_the_pipeline_and_records_it(
+        stand_in: dict[str, Any], monkeypatch: pytest.MonkeyPatch) -> None:
+    d = stand_in["dir"]
+    _run(monkeypatch, "--model-dir", str(d), "--pairs", "40", "--folds", "2", "--threads", "1")
+    first = Calibration.load(d / "calibration.json")
+    prev = d / "previous.json"
+    (d / "calibration.json").rename(prev)
+    _run(monkeypatch, "--model-dir", str(d), "--pairs", "40", "--folds", "2", "--threads", "1", "--collect-with", str(prev))
+    loaded = stand_in["calibration"]
+    assert isinstance(loaded, Calibration) and loaded.thresholds == first.thresholds
+    meta = json.loads((d / "calibration.json").read_text())["meta"]
+    assert meta["collected_with"]["thresholds"] == first.thresholds
+    assert "--collect-with" in meta["command"]
