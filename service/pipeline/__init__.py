@@ -354,7 +354,7 @@ class RegistrationPipeline:
                 extra = [Hypothesis(init_c, score, 0.0, 0, -1, np.zeros((0, 3)), np.zeros(0, bool), [], 0.0)]
             return rank(hyps + extra)
         return rank_by_confidence(hyps, lambda h, n: self._confidence(h, n, len(hyps), src, src_f, ref_f,
-                                                                       src_tree, ref_tree, vs, score_pts))[0]
+                                                                       src_tree, ref_tree, vs, score_pts))
 
     def info(self) -> dict[str, Any]:
         return self.manifest.info()

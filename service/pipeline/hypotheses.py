@@ -66,21 +66,21 @@ def groups(ranked: list[Hypothesis], rot_deg: float = 10.0, trans_m: float = 0.2
 
 
 def rank_by_confidence(hyps: list[Hypothesis], confidence: Callable[[Hypothesis, int], float],
-                       rot_deg: float = 10.0, trans_m: float = 0.2) -> tuple[list[Hypothesis], float | None]:
+                       rot_deg: float = 10.0, trans_m: float = 0.2) -> list[Hypothesis]:
     """Rank by the calibrated confidence of each distinct pose instead of its fitness alone.
 
     The hypotheses are ranked by score (``rank``) and grouped by agreement (``groups``); each group's leader
     gets ``confidence(leader, group size)`` (service.pipeline.trust on the coarse pose, its support = the group
     size); groups are ordered by it (then by score), members follow their leader. With one group nothing is
-    computed (every chain found the same pose): -> (ranked list, best confidence or None when not computed).
+    computed (every chain found the same pose) -> the ranked list.
     Why: fitness prefers any alignment that lays large surfaces onto each other (floor onto floor); the
     calibrated features also weigh free-space violations, inlier counts and their extent."""
     gs = groups(rank(hyps), rot_deg, trans_m)
     if len(gs) < 2:
-        return [h for g in gs for h in g], None
+        return [h for g in gs for h in g]
     conf = [confidence(g[0], len(g)) for g in gs]
     order = sorted(range(len(gs)), key=lambda i: (-conf[i], -gs[i][0].score, gs[i][0].chain))
-    return [h for i in order for h in gs[i]], conf[order[0]]
+    return [h for i in order for h in gs[i]]
 
 
 def ambiguity(ranked: list[Hypothesis], rot_deg: float = 10.0, trans_m: float = 0.2) -> float:

@@ -72,12 +72,12 @@ def test_rank_by_confidence_orders_distinct_poses_by_their_confidence():
     def conf(h, n):
         seen.append((h.chain, n))
         return {1: 0.2, 2: 0.8}[h.chain]
-    ranked, best = rank_by_confidence(hs, conf)
-    assert [h.chain for h in ranked] == [2, 0, 1] and best == 0.8
+    ranked = rank_by_confidence(hs, conf)
+    assert [h.chain for h in ranked] == [2, 0, 1]
     assert sorted(seen) == [(1, 1), (2, 2)]
 
 
 def test_rank_by_confidence_computes_nothing_when_all_agree():
     hs = [hyp(small_motion(d, 0.0), 0.8 - 0.1 * k, k) for k, d in enumerate([0.0, 1.0, 2.0])]
-    ranked, best = rank_by_confidence(hs, lambda h, n: pytest.fail("no confidence needed"))
-    assert [h.chain for h in ranked] == [0, 1, 2] and best is None
+    ranked = rank_by_confidence(hs, lambda h, n: pytest.fail("no confidence needed"))
+    assert [h.chain for h in ranked] == [0, 1, 2]
