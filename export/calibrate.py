@@ -15,6 +15,13 @@ that calibration loaded (ranking + escalation) and refits on those: one fixed-po
 
     python export/calibrate.py --model-dir artifacts/diffreg-pc2pc-0.2.0 --threads 1 \
         --collect-with artifacts/diffreg-pc2pc-0.2.0/calibration.json
+
+``--max-failed-correct`` is the share of the correct calibration answers (out of fold) that the ``failed``
+threshold may mark failed; it trades that share against the share of non-overlapping pairs marked failed (our
+targets: <= 5 % and >= 90 %). The default 0.035 balances the two margins on the out-of-fold answers of the
+pipeline with escalation (3.5 % vs 92 %; 3 %, the earlier default, gave 2.9 % vs 89 % there); the script
+prints that trade-off for a few budgets. ``--rows-out`` saves the collected answers and ``--from-rows`` refits
+from them without running the pipeline again (same fit, other settings).
 """
 from __future__ import annotations
 
@@ -34,7 +41,7 @@ from models.data.trust_pairs import is_correct, trust_pairs  # noqa: E402
 from service.pipeline import RegistrationPipeline  # noqa: E402
 from service.pipeline.manifest import ModelManifest  # noqa: E402
 from service.pipeline.pose import icp_method  # noqa: E402
-from service.pipeline.trust import Calibration, auroc, reliability  # noqa: E402
+from service.pipeline.trust import FEATURES, Calibration, auroc, choose_thresholds, out_of_fold_confidence, reliability  # noqa: E402,E501
 
 
 def main() -> None:
@@ -49,10 +56,28 @@ def main() -> None:
     ap.add_argument("--collect-with", type=Path, default=None,
                     help="calibration.json loaded while collecting the answers (the service's confidence ranking and "
                          "escalation); default: none (fitness ranking, no escalation)")
+    ap.add_argument("--max-failed-correct", type=float, default=0.035,
+                    help="share of correct calibration answers the failed threshold may mark failed (see above)")
     ap.add_argument("--rows-out", type=Path, default=None,
                     help="also write every pair's name, label and trust features here (JSON), for feature studies "
                          "without re-running the pipeline")
+    ap.add_argument("--from-rows", type=Path, default=None,
+                    help="refit from answers saved by --rows-out instead of running the pipeline")
     args = ap.parse_args()
+    if args.from_rows is not None:
+        saved = json.loads(args.from_rows.read_text())
+        items, meta = saved["rows"], {**saved["meta"], "refit_from_rows": "python export/calibrate.py " +
+                                      " ".join(sys.argv[1:])}
+    else:
+        items, meta = collect(args)
+    if args.rows_out is not None:
+        args.rows_out.parent.mkdir(parents=True, exist_ok=True)
+        args.rows_out.write_text(json.dumps({"meta": meta, "rows": items}))
+    fit(args, items, meta)
+
+
+def collect(args: argparse.Namespace) -> tuple[list[dict], dict]:
+    """Run the service pipeline on the calibration pairs -> (rows: name, overlap, label, features; meta)."""
     from tqdm import tqdm
     assert args.first_seed in TRAIN_SEEDS
     # fit from the raw features; a calibration only steers which answer is given (--collect-with)
@@ -73,15 +98,30 @@ def main() -> None:
             "collected_with": None if collect_cal is None else {
                 "thresholds": collect_cal.thresholds, "fit_on": collect_cal.meta.get("command")},
             "command": "python export/calibrate.py " + " ".join(sys.argv[1:]), "fit_seconds": round(time.time() - t0)}
-    if args.rows_out is not None:
-        args.rows_out.parent.mkdir(parents=True, exist_ok=True)
-        args.rows_out.write_text(json.dumps([{"name": p["name"], "overlapping": p["overlapping"], "overlap": p["overlap"],
-                                              "correct": bool(c), "features": r} for p, c, r in zip(pairs, labels, rows)]))
-    groups = [p["name"].split("-vs-")[0] for p in pairs]        # a non-overlapping pair goes with its first scene
-    cal = Calibration.fit(rows, labels, meta, groups=groups, folds=args.folds, l2=args.l2)
+    return [{"name": p["name"], "overlapping": p["overlapping"], "overlap": p["overlap"], "correct": bool(c),
+             "features": r} for p, c, r in zip(pairs, labels, rows)], meta
+
+
+def fit(args: argparse.Namespace, items: list[dict], meta: dict) -> None:
+    """Fit, report the failed-threshold trade-off, write <model-dir>/calibration.json."""
+    rows, labels = [it["features"] for it in items], [bool(it["correct"]) for it in items]
+    groups = [it["name"].split("-vs-")[0] for it in items]     # a non-overlapping pair goes with its first scene
+    fit_kw = {"groups": groups, "folds": args.folds, "l2": args.l2}
+    cal = Calibration.fit(rows, labels, {**meta, "max_failed_correct": args.max_failed_correct}, **fit_kw,
+                          max_failed_correct=args.max_failed_correct)
     conf = [cal.confidence(r) for r in rows]
     ece, _ = reliability(conf, labels)
     cal.meta["in_sample"] = {"auroc": auroc(conf, labels), "ece": ece}
+    x = np.array([[r[k] for k in FEATURES] for r in rows], dtype=np.float64)
+    y = np.asarray(labels, dtype=bool)
+    oof, _ = out_of_fold_confidence(x, y.astype(np.float64), groups, args.folds, args.l2)
+    none = np.array([not it["overlapping"] for it in items])
+    trade = {}
+    for budget in sorted({0.02, 0.03, 0.035, 0.04, 0.05, args.max_failed_correct}):
+        t = choose_thresholds(oof, y, budget)["failed"]
+        trade[str(budget)] = {"failed_threshold": t, "correct_failed": round(float(np.mean(oof[y] < t)), 4),
+                              "non_overlapping_failed": round(float(np.mean(oof[none] < t)), 4) if none.any() else None}
+    cal.meta["failed_threshold_tradeoff_out_of_fold"] = trade
     cal.save(args.model_dir / "calibration.json")
     print(json.dumps({"thresholds": cal.thresholds, **cal.meta}, indent=1))
     print(f"wrote {args.model_dir / 'calibration.json'}")

@@ -184,6 +184,15 @@ def out_of_fold_logits(x: F64, y: F64, groups: Sequence[Any], folds: int = 5, l2
     return z
 
 
+def out_of_fold_confidence(x: NDArray[np.float64], y: NDArray[np.float64], groups: Sequence[Any], folds: int,
+                           l2: float) -> tuple[F64, tuple[float, float]]:
+    """Raw features (n, d), labels -> (Platt-scaled out-of-fold confidences (n,), Platt (a, c)): what
+    Calibration.fit reads its thresholds and cross-validated figures from."""
+    z = out_of_fold_logits(x, y, groups, folds, l2)
+    pa, pc = fit_logistic(z[:, None], y, l2=0.0)
+    return _sigmoid(pa[0] * z + pc), (float(pa[0]), float(pc))
+
+
 def choose_thresholds(conf: F64, y: NDArray[np.bool_], max_failed_correct: float = 0.03, ok_precision: float = 0.95
                       ) -> dict[str, float]:
     """failed: the highest value that marks at most ``max_failed_correct`` of the correct results failed;
@@ -261,9 +270,7 @@ class Calibration:
         y = np.asarray(correct, dtype=np.float64)
         groups = list(range(len(rows))) if groups is None else list(groups)
         mu, sd, w, b = _fit_standardised(x, y, l2)
-        z = out_of_fold_logits(x, y, groups, folds, l2)
-        pa, pc = fit_logistic(z[:, None], y, l2=0.0)
-        conf = _sigmoid(pa[0] * z + pc)
+        conf, (pa, pc) = out_of_fold_confidence(x, y, groups, folds, l2)
         yb = y.astype(bool)
         th = choose_thresholds(conf, yb, max_failed_correct, ok_precision)
         ece, _ = reliability(conf, yb)
@@ -271,7 +278,7 @@ class Calibration:
             "auroc": auroc(conf, yb), "ece": ece,
             "failed_rate_correct": float(np.mean(conf[yb] < th["failed"])) if yb.any() else None,
             "failed_rate_wrong": float(np.mean(conf[~yb] < th["failed"])) if (~yb).any() else None}}
-        return cls(list(FEATURES), mu.tolist(), sd.tolist(), w.tolist(), b, th, meta, [float(pa[0]), float(pc)])
+        return cls(list(FEATURES), mu.tolist(), sd.tolist(), w.tolist(), b, th, meta, [pa, pc])
 
     def save(self, path: Path) -> None:
         path.write_text(json.dumps(asdict(self), indent=1) + "\n")

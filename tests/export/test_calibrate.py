@@ -94,3 +94,21 @@ def test_collect_with_loads_that_calibration_into_the_pipeline_and_records_it(
     meta = json.loads((d / "calibration.json").read_text())["meta"]
     assert meta["collected_with"]["thresholds"] == first.thresholds
     assert "--collect-with" in meta["command"]
+
+
+def test_from_rows_refits_without_the_pipeline_and_the_budget_moves_the_failed_threshold(
+        stand_in: dict[str, Any], monkeypatch: pytest.MonkeyPatch) -> None:
+    d = stand_in["dir"]
+    rows = d / "rows.json"
+    _run(monkeypatch, "--model-dir", str(d), "--pairs", "60", "--folds", "2", "--threads", "1",
+         "--max-failed-correct", "0.0", "--rows-out", str(rows))
+    strict = Calibration.load(d / "calibration.json")
+    calls = len(stand_in["calls"])
+    _run(monkeypatch, "--model-dir", str(d), "--folds", "2", "--from-rows", str(rows), "--max-failed-correct", "0.5")
+    assert len(stand_in["calls"]) == calls                                 # no pipeline run
+    loose = Calibration.load(d / "calibration.json")
+    assert loose.weights == strict.weights                                 # same answers, same fit
+    assert loose.thresholds["failed"] > strict.thresholds["failed"]
+    assert loose.meta["max_failed_correct"] == 0.5 and "--from-rows" in loose.meta["refit_from_rows"]
+    trade = loose.meta["failed_threshold_tradeoff_out_of_fold"]
+    assert trade["0.5"]["correct_failed"] >= trade["0.02"]["correct_failed"]
