@@ -41,7 +41,8 @@ from models.data.trust_pairs import is_correct, trust_pairs  # noqa: E402
 from service.pipeline import RegistrationPipeline  # noqa: E402
 from service.pipeline.manifest import ModelManifest  # noqa: E402
 from service.pipeline.pose import icp_method  # noqa: E402
-from service.pipeline.trust import FEATURES, Calibration, auroc, choose_thresholds, out_of_fold_confidence, reliability  # noqa: E402,E501
+from service.pipeline.trust import (Calibration, auroc, choose_thresholds, feature_matrix,  # noqa: E402
+                                    out_of_fold_confidence, reliability)
 
 
 def main() -> None:
@@ -106,15 +107,14 @@ def fit(args: argparse.Namespace, items: list[dict], meta: dict) -> None:
     """Fit, report the failed-threshold trade-off, write <model-dir>/calibration.json."""
     rows, labels = [it["features"] for it in items], [bool(it["correct"]) for it in items]
     groups = [it["name"].split("-vs-")[0] for it in items]     # a non-overlapping pair goes with its first scene
-    fit_kw = {"groups": groups, "folds": args.folds, "l2": args.l2}
-    cal = Calibration.fit(rows, labels, {**meta, "max_failed_correct": args.max_failed_correct}, **fit_kw,
-                          max_failed_correct=args.max_failed_correct)
+    cal = Calibration.fit(rows, labels, {**meta, "max_failed_correct": args.max_failed_correct}, groups=groups,
+                          folds=args.folds, l2=args.l2, max_failed_correct=args.max_failed_correct)
     conf = [cal.confidence(r) for r in rows]
     ece, _ = reliability(conf, labels)
     cal.meta["in_sample"] = {"auroc": auroc(conf, labels), "ece": ece}
-    x = np.array([[r[k] for k in FEATURES] for r in rows], dtype=np.float64)
     y = np.asarray(labels, dtype=bool)
-    oof, _ = out_of_fold_confidence(x, y.astype(np.float64), groups, args.folds, args.l2)
+    # the same out-of-fold confidences Calibration.fit read its thresholds from, for the other budgets
+    oof, _ = out_of_fold_confidence(feature_matrix(rows), y.astype(np.float64), groups, args.folds, args.l2)
     none = np.array([not it["overlapping"] for it in items])
     trade = {}
     for budget in sorted({0.02, 0.03, 0.035, 0.04, 0.05, args.max_failed_correct}):

@@ -154,10 +154,15 @@ def evaluate(model: DiffReg, pairs: list[TrainPair], cfg: DiffRegConfig, num_ste
 def save_checkpoint(path: Path, model: nn.Module, opt: torch.optim.Optimizer, step: int, cfg: Any,
                     extra: dict[str, Any]) -> None:
     """Atomic write: model weights, optimiser, step and the config dict (any variant)."""
+    _atomic_save({"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step,
+                  "config": cfg.to_dict(), **extra}, path)
+
+
+def _atomic_save(obj: dict[str, Any], path: Path) -> None:
+    """torch.save to a temporary file beside ``path``, then rename: a reader never sees half a checkpoint."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
-    torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step,
-                "config": cfg.to_dict(), **extra}, tmp)
+    torch.save(obj, tmp)
     os.replace(tmp, path)
 
 
@@ -173,11 +178,8 @@ def final_checkpoint(out: Path, cfg: Any, overwrite: bool) -> Path:
 
 def publish_checkpoint(last: Path, final: Path) -> None:
     """runs/<name>/last.pt -> the final checkpoint (weights, step and config; no optimiser), atomically."""
-    final.parent.mkdir(parents=True, exist_ok=True)
     ck = torch.load(last, map_location="cpu", weights_only=False)
-    tmp = final.with_suffix(".tmp")
-    torch.save({"model": ck["model"], "step": ck["step"], "config": ck["config"]}, tmp)
-    os.replace(tmp, final)
+    _atomic_save({"model": ck["model"], "step": ck["step"], "config": ck["config"]}, final)
     print(f"wrote {final}")
 
 

@@ -184,6 +184,11 @@ def out_of_fold_logits(x: F64, y: F64, groups: Sequence[Any], folds: int = 5, l2
     return z
 
 
+def feature_matrix(rows: Sequence[dict[str, float]]) -> F64:
+    """trust_features dicts -> (n, len(FEATURES)) raw feature matrix, in FEATURES order."""
+    return np.array([[r[k] for k in FEATURES] for r in rows], dtype=np.float64)
+
+
 def out_of_fold_confidence(x: NDArray[np.float64], y: NDArray[np.float64], groups: Sequence[Any], folds: int,
                            l2: float) -> tuple[F64, tuple[float, float]]:
     """Raw features (n, d), labels -> (Platt-scaled out-of-fold confidences (n,), Platt (a, c)): what
@@ -266,7 +271,7 @@ class Calibration:
         own group), and the thresholds (choose_thresholds) on the out-of-fold confidences, so that neither
         is tuned on the in-sample fit, which is more confident than it will be on new pairs.
         ``meta["cross_validated"]`` records the out-of-fold AUROC, ECE and failed rates."""
-        x = np.array([[r[k] for k in FEATURES] for r in rows], dtype=np.float64)
+        x = feature_matrix(rows)
         y = np.asarray(correct, dtype=np.float64)
         groups = list(range(len(rows))) if groups is None else list(groups)
         mu, sd, w, b = _fit_standardised(x, y, l2)
