@@ -22,17 +22,22 @@ def fmt(v: object, spec: str) -> str:
 
 def rigid_table(res: dict) -> str:
     rows = ["| split | pairs | method | recall | median RRE (°) | median RTE (m) | RRE / RTE of successes | "
-            "inlier ratio | median time (s) |", "|---|---|---|---|---|---|---|---|---|"]
+            "inlier ratio | median time (s) | failures that fit better than the truth |",
+            "|---|---|---|---|---|---|---|---|---|---|"]
     for split, methods in res["splits"].items():
         for m, s in methods.items():
             rows.append(f"| {split} | {s['pairs']} | {NAMES.get(m, m)} | {100 * s['recall']:.1f} % | "
                         f"{fmt(s['median_rre_deg'], '.2f')} | {fmt(s['median_rte_m'], '.3f')} | "
                         f"{fmt(s['median_rre_deg_ok'], '.2f')} / {fmt(s['median_rte_m_ok'], '.3f')} | "
-                        f"{100 * s['mean_inlier_ratio']:.1f} % | {fmt(s['median_time_s'], '.2f')} |")
+                        f"{100 * s['mean_inlier_ratio']:.1f} % | {fmt(s['median_time_s'], '.2f')} | "
+                        f"{fmt(s.get('failed_but_fits_better_than_truth'), 'd')} |")
     meta = res["meta"]
     rows.append("")
     rows.append(f"`{meta['command']}` — model {meta['model']} {meta['version']}, S = {meta['num_steps']} DDIM steps, "
-                f"{meta['machine']}; success = {meta['criteria']}. Per-pair numbers: `bench/results/rigid.json`.")
+                f"{meta['machine']}; success = {meta['criteria']}. Last column: failed pairs whose answer puts at "
+                f"least as many source points within 5 cm of the target as the true pose does (by overlap the "
+                f"geometry prefers the wrong pose: symmetric or repeated structure). "
+                f"Per-pair numbers: `bench/results/rigid.json`.")
     return "\n".join(rows)
 
 

@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterable
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -38,6 +39,7 @@ from service.settings import DEFAULT_MODEL_DIR  # noqa: E402
 
 REAL = ROOT.parent / "shared" / "data" / "real" / "3dmatch_redkitchen"
 RRE_MAX, RTE_MAX, INLIER_DIST = 15.0, 0.3, 0.1
+COVER_DIST, COVER_POINTS = 0.05, 20_000      # coverage: source points within 5 cm of the target (2 x 2.5 cm voxel)
 
 
 def real_pairs(rng: np.random.Generator, motions: int) -> list[dict[str, Any]]:
@@ -78,6 +80,12 @@ def synthetic_pairs(count: int, lo: float, hi: float, rng: np.random.Generator,
 
 def errors(est: np.ndarray, gt: np.ndarray) -> tuple[float, float]:
     return rotation_error_deg(est[:3, :3], gt[:3, :3]), float(np.linalg.norm(est[:3, 3] - gt[:3, 3]))
+
+
+def coverage(transform: np.ndarray, src_sub: np.ndarray, ref_tree: cKDTree, dist: float = COVER_DIST) -> float:
+    """Share of the source points (a subsample) within ``dist`` of the target under ``transform``."""
+    d, _ = ref_tree.query(apply_transform(transform, src_sub), k=1, distance_upper_bound=dist)
+    return float(np.isfinite(d).mean())
 
 
 def inlier_ratio(src: np.ndarray, ref: np.ndarray, corr: np.ndarray, gt: np.ndarray) -> float:
@@ -149,7 +157,14 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
     rre = np.array([r["rre"] for r in rows])
     rte = np.array([r["rte"] for r in rows])
     ok = (rre < RRE_MAX) & (rte < RTE_MAX)
-    return {"pairs": len(rows), "recall": float(ok.mean()) if len(rows) else 0.0,
+    out: dict[str, Any] = {}
+    if rows and "coverage" in rows[0]:
+        # failures whose wrong pose lays at least as much of the source on the target as the true pose does:
+        # by overlap the geometry prefers the wrong answer (symmetric or repeated structure), so a check of
+        # the fit alone cannot reject it
+        fits_better = np.array([r["coverage"] >= r["gt_coverage"] for r in rows], dtype=bool)
+        out["failed_but_fits_better_than_truth"] = int((~ok & fits_better).sum())
+    return {**out, "pairs": len(rows), "recall": float(ok.mean()) if len(rows) else 0.0,
             "median_rre_deg": float(np.median(rre)) if len(rows) else None,
             "median_rte_m": float(np.median(rte)) if len(rows) else None,
             "median_rre_deg_ok": float(np.median(rre[ok])) if ok.any() else None,
@@ -196,13 +211,19 @@ def main() -> None:
         results["per_pair"][split] = []
         rows_by: dict[str, list[dict[str, Any]]] = {m: [] for m in methods}
         for k, p in enumerate(pairs):
-            entry: dict[str, Any] = {"name": p["name"], "overlap": round(float(p["overlap"]), 4)}
+            ref_tree = cKDTree(p["ref"])
+            src_sub = np.asarray(p["src"])[::max(1, len(p["src"]) // COVER_POINTS)]
+            gt_cov = coverage(p["gt"], src_sub, ref_tree)
+            entry: dict[str, Any] = {"name": p["name"], "overlap": round(float(p["overlap"]), 4),
+                                     "gt_coverage": round(gt_cov, 4)}
             for mname, fn in methods.items():
                 out = fn(p)
                 rre, rte = errors(out["T"], p["gt"])
-                rows_by[mname].append({"rre": rre, "rte": rte, "ir": out["ir"], "time_s": out["time_s"]})
+                cov = coverage(out["T"], src_sub, ref_tree)
+                rows_by[mname].append({"rre": rre, "rte": rte, "ir": out["ir"], "time_s": out["time_s"],
+                                       "coverage": cov, "gt_coverage": gt_cov})
                 entry[mname] = {"rre_deg": round(rre, 3), "rte_m": round(rte, 4), "inlier_ratio": round(out["ir"], 4),
-                                "time_s": round(out["time_s"], 3)}
+                                "time_s": round(out["time_s"], 3), "coverage": round(cov, 4)}
             results["per_pair"][split].append(entry)
             msg = "  ".join(f"{m}: {e['rre_deg']:.1f}deg {e['rte_m']:.2f}m {e['time_s']:.2f}s"
                             for m, e in entry.items() if isinstance(e, dict))

@@ -25,7 +25,7 @@ from service.pipeline.pose import (ICP_METHODS, extract_correspondences, fitness
 from service.pipeline.parse import estimate_spacing
 from service.pipeline.preprocess import CloudInputs, prepare_cloud
 from service.pipeline.sampler import sample
-from service.pipeline.trust import Calibration, trust_features
+from service.pipeline.trust import Calibration, Descriptors, trust_features
 
 MIN_SUPERPOINTS = 16
 Progress = Callable[[str, int, int], None]   # (stage, done, total); may raise to abort
@@ -227,6 +227,7 @@ class RegistrationPipeline:
         schedule = DdimSchedule.from_manifest(self.manifest.data["schedule"], num_steps)
         feats = {"src_feats": bb["src_feats"], "ref_feats": bb["ref_feats"],
                  "src_points_c": src.points_c, "ref_points_c": ref.points_c}
+        desc = Descriptors(bb["src_feats"], bb["ref_feats"], ref.points_c, float(cfg["preprocess"]["coarse_voxel"]))
         if voxel_size:
             vs, vs_source = float(voxel_size), "request"
         else:   # automatic: the trained grid, or the scan's own spacing when it is sparser (fitness threshold 2 vs)
@@ -275,7 +276,7 @@ class RegistrationPipeline:
         k_final = max(k_hyp, int(escalate_to or 0))
         while True:                    # once, or twice when the answer of the first K chains is not "ok"
             with timer("rank"):
-                ranked = self._rank(hyps, src, src_f, ref_f, src_tree, ref_tree, vs, score_pts, init_c)
+                ranked = self._rank(hyps, src, src_f, ref_f, src_tree, ref_tree, vs, score_pts, init_c, desc)
             best = ranked[0]
             chains = [h for h in ranked if h.chain >= 0]
             transform_c, corr = best.transform_c, chains[0].correspondences
@@ -293,7 +294,7 @@ class RegistrationPipeline:
                 fitness, rmse = fitness_rmse(src_f, ref_tree, transform_c, 2.0 * vs, self.threads)
                 top = chains[0]
                 trust_f = trust_features(transform_c, src_f, ref_f, src_tree, ref_tree, vs, fitness, score_pts,
-                                       top.correspondences, top.inlier_mask, src.points_c, support(chains), k_hyp)
+                                       top.correspondences, top.inlier_mask, src.points_c, support(chains), k_hyp, desc)
                 conf = self.calibration.confidence(trust_f) if self.calibration else None
                 status = self.calibration.status(conf) if self.calibration and conf is not None else None
             if k_final <= k_hyp or init_c is not None or status in (None, "ok"):
@@ -334,16 +335,16 @@ class RegistrationPipeline:
 
     def _confidence(self, h: Hypothesis, agreeing: int, k_hyp: int, src: CloudInputs, src_f: NDArray[np.float64],
                     ref_f: NDArray[np.float64], src_tree: cKDTree, ref_tree: cKDTree, vs: float,
-                    score_pts: NDArray[np.float64]) -> float:
+                    score_pts: NDArray[np.float64], desc: Descriptors) -> float:
         """Calibrated confidence of one coarse hypothesis (its fitness on score_pts, support = agreeing)."""
         assert self.calibration is not None
         f = trust_features(h.transform_c, src_f, ref_f, src_tree, ref_tree, vs, h.score, score_pts,
-                           h.correspondences, h.inlier_mask, src.points_c, agreeing, k_hyp)
+                           h.correspondences, h.inlier_mask, src.points_c, agreeing, k_hyp, desc)
         return self.calibration.confidence(f)
 
     def _rank(self, hyps: list[Hypothesis], src: CloudInputs, src_f: NDArray[np.float64], ref_f: NDArray[np.float64],
               src_tree: cKDTree, ref_tree: cKDTree, vs: float, score_pts: NDArray[np.float64],
-              init_c: NDArray[np.float64] | None) -> list[Hypothesis]:
+              init_c: NDArray[np.float64] | None, desc: Descriptors) -> list[Hypothesis]:
         """Chains' hypotheses -> ranked, best first. With a prior init the guess competes as one more
         hypothesis under the fitness ranking (it has no correspondences for the trust features); without a
         calibration the ranking is by fitness."""
@@ -354,7 +355,7 @@ class RegistrationPipeline:
                 extra = [Hypothesis(init_c, score, 0.0, 0, -1, np.zeros((0, 3)), np.zeros(0, bool), [], 0.0)]
             return rank(hyps + extra)
         return rank_by_confidence(hyps, lambda h, n: self._confidence(h, n, len(hyps), src, src_f, ref_f,
-                                                                       src_tree, ref_tree, vs, score_pts))
+                                                                       src_tree, ref_tree, vs, score_pts, desc))
 
     def info(self) -> dict[str, Any]:
         return self.manifest.info()

@@ -15,6 +15,11 @@
                            the share farther than 4 voxels from it, the worse of the two directions: surfaces
                            crossing the other scan's interior, where that scan saw empty space
         free_space_share   the same count over all the points (not only those inside)
+        descriptor_agreement     of the source superpoints the pose puts within one superpoint spacing of a
+                                 target superpoint, the share whose neighbour is among their 3 most similar
+                                 target descriptors (backbone features, cosine): the model's own check that
+                                 the surfaces laid on each other are the same surfaces
+        log_descriptor_agreeing  log(1 + that number of agreeing superpoints)
     logit      = w . standardised(features) + b                    (L2-regularised logistic regression)
     confidence = sigmoid(a * logit + c)                            (Platt scaling fit on out-of-fold logits)
     status     = "ok" if confidence >= thresholds.ok, "failed" if < thresholds.failed, else "uncertain"
@@ -38,12 +43,22 @@ from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 F64 = NDArray[np.float64]
 FEATURES = ("fitness", "sharpness", "support", "log_inliers", "log_mutual_inliers", "inlier_extent", "free_space",
-            "free_space_share")
+            "free_space_share", "descriptor_agreement", "log_descriptor_agreeing")
 FREE_SPACE_POINTS = 4000       # points of each cloud tested against the other's hull
 HULL_POINTS = 2000             # points the hull is built from
 HULL_MARGIN = 0.05             # m: the hull is shrunk by this much (a point on the other's boundary is not inside)
 FREE_SPACE_VOXELS = 4.0        # farther than this many voxels from the other cloud = in its free space
 SHARPNESS_VOXELS = 8.0
+DESCRIPTOR_TOP = 3             # descriptor_agreement: a geometric neighbour among this many most similar descriptors
+
+
+@dataclass(frozen=True)
+class Descriptors:
+    """The backbone's superpoint features of one pair, for descriptor_agreement."""
+    src_feats: NDArray[np.floating]            # (N, d)
+    ref_feats: NDArray[np.floating]            # (M, d)
+    ref_superpoints: NDArray[np.floating]      # (M, 3), target frame (re-centred)
+    radius: float                              # m: superpoints this close overlap (the superpoint grid)
 # Why a confidence is low, in words: per feature, its natural direction (+1: higher means a better answer) and
 # what a bad value of it means. Calibration.reasons reports a feature only when the fitted weight has its
 # natural sign: with correlated features a weight can flip (fitness's does), and "fitness is high, so the
@@ -57,6 +72,8 @@ REASONS: dict[str, tuple[int, str]] = {
     "inlier_extent": (1, "the agreeing correspondences lie on one plane (a floor, a wall), which any two rooms share"),
     "free_space": (-1, "surfaces of one scan cross space the other scan saw as empty"),
     "free_space_share": (-1, "surfaces of one scan cross space the other scan saw as empty"),
+    "descriptor_agreement": (1, "the surfaces the pose lays on each other do not look alike to the model"),
+    "log_descriptor_agreeing": (1, "the surfaces the pose lays on each other do not look alike to the model"),
 }
 
 
@@ -107,10 +124,44 @@ def free_space(points: F64, other: F64, other_tree: cKDTree, far: float, margin:
     return n_far / int(inside.sum()), n_far / len(points)
 
 
+def descriptor_agreement(transform: F64, src_superpoints: NDArray[np.floating], ref_superpoints: NDArray[np.floating],
+                         src_feats: NDArray[np.floating], ref_feats: NDArray[np.floating], radius: float,
+                         top: int = DESCRIPTOR_TOP) -> tuple[float, int]:
+    """Do the superpoints the pose puts on each other also look alike to the backbone?
+
+    Source superpoints moved by ``transform`` that land within ``radius`` of a target superpoint overlap
+    geometrically; such a superpoint *agrees* when one of those target superpoints (its 3 nearest within the
+    radius) is among the ``top`` most similar target descriptors of its row (cosine of the backbone features).
+    A right pose puts matching surfaces on each other, so their descriptors (trained to match) agree; a wrong
+    pose that lines up a floor or a wall puts look-alike but not matching superpoints together, whose rank
+    among hundreds of similar planar descriptors is near random. -> (agreeing / overlapping, agreeing);
+    (0, 0) when nothing overlaps."""
+    if len(src_superpoints) == 0 or len(ref_superpoints) == 0:
+        return 0.0, 0
+    moved = _apply(transform, src_superpoints)
+    d, j = cKDTree(np.asarray(ref_superpoints, np.float64)).query(moved, k=min(3, len(ref_superpoints)),
+                                                                    distance_upper_bound=radius)
+    d, j = d.reshape(len(moved), -1), j.reshape(len(moved), -1)
+    near = np.isfinite(d)
+    rows = np.flatnonzero(near.any(1))
+    if len(rows) == 0:
+        return 0.0, 0
+    fs = np.asarray(src_feats, np.float64)[rows]
+    fr = np.asarray(ref_feats, np.float64)
+    fs /= np.linalg.norm(fs, axis=1, keepdims=True) + 1e-12
+    fr = fr / (np.linalg.norm(fr, axis=1, keepdims=True) + 1e-12)
+    sim = fs @ fr.T                                                        # (overlapping, M)
+    kth = -np.partition(-sim, min(top, sim.shape[1]) - 1, axis=1)[:, min(top, sim.shape[1]) - 1]
+    jj = np.where(near[rows], j[rows], 0)
+    s_near = np.where(near[rows], np.take_along_axis(sim, jj, 1), -np.inf)
+    agree = int((s_near.max(1) >= kth).sum())
+    return agree / len(rows), agree
+
+
 def trust_features(transform: F64, src_points: F64, ref_points: F64, src_tree: cKDTree, ref_tree: cKDTree,
                    voxel: float, fitness: float, score_points: F64, correspondences: F64,
                    inlier_mask: NDArray[np.bool_], src_superpoints: NDArray[np.floating], support: int,
-                   num_hypotheses: int) -> dict[str, float]:
+                   num_hypotheses: int, descriptors: Descriptors | None = None) -> dict[str, float]:
     """The features of one answer (see the module doc), all in the re-centred frames.
 
     transform (4, 4): the answer, source -> target; src_points / ref_points: the fine clouds (with their
@@ -129,11 +180,15 @@ def trust_features(transform: F64, src_points: F64, ref_points: F64, src_tree: c
     b = _apply(np.linalg.inv(transform), ref_points[::max(1, len(ref_points) // FREE_SPACE_POINTS)])
     fs_a = free_space(a, ref_points, ref_tree, FREE_SPACE_VOXELS * vs)
     fs_b = free_space(b, src_points, src_tree, FREE_SPACE_VOXELS * vs)
+    da = (0.0, 0) if descriptors is None else descriptor_agreement(
+        transform, src_superpoints, descriptors.ref_superpoints, descriptors.src_feats, descriptors.ref_feats,
+        descriptors.radius)
     return {"fitness": float(fitness), "sharpness": on / near if near else 0.0,
             "support": float(support) / max(1, num_hypotheses),
             "log_inliers": float(np.log1p(mask.sum())), "log_mutual_inliers": float(np.log1p((mask & mutual).sum())),
             "inlier_extent": inlier_extent(inl_pts),
-            "free_space": max(fs_a[0], fs_b[0]), "free_space_share": max(fs_a[1], fs_b[1])}
+            "free_space": max(fs_a[0], fs_b[0]), "free_space_share": max(fs_a[1], fs_b[1]),
+            "descriptor_agreement": da[0], "log_descriptor_agreeing": float(np.log1p(da[1]))}
 
 
 def _sigmoid(z: NDArray[np.float64]) -> NDArray[np.float64]:

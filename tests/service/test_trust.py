@@ -8,8 +8,9 @@ import pytest
 from scipy.spatial import cKDTree
 
 from service.pipeline.pose import apply_transform, extract_correspondences, make_transform
-from service.pipeline.trust import (FEATURES, Calibration, auroc, choose_thresholds, fit_logistic, free_space,
-                                    inlier_extent, mutual_mask, out_of_fold_logits, reliability, trust_features)
+from service.pipeline.trust import (FEATURES, Calibration, auroc, choose_thresholds, descriptor_agreement,
+                                    fit_logistic, free_space, inlier_extent, mutual_mask, out_of_fold_logits,
+                                    reliability, trust_features)
 from tests.conftest import random_rigid
 
 
@@ -100,6 +101,23 @@ def features_for(src: np.ndarray, ref: np.ndarray, transform: np.ndarray, rng: n
                           support=3, num_hypotheses=3)
 
 
+def test_descriptor_agreement_is_high_for_the_right_pose_and_low_for_a_wrong_one():
+    rng = np.random.default_rng(11)
+    ref_sp = rng.uniform(-1, 1, (120, 3))
+    feats = rng.normal(size=(120, 16))                                   # distinct descriptors per superpoint
+    gt = random_rigid(rng)
+    src_sp = apply_transform(np.linalg.inv(gt), ref_sp[:80]) + rng.normal(0, 0.01, (80, 3))
+    src_feats = feats[:80] + rng.normal(0, 0.3, (80, 16))               # the same surfaces, noisy descriptors
+    share, n = descriptor_agreement(gt, src_sp, ref_sp, src_feats, feats, radius=0.05)
+    assert share > 0.9 and n > 70
+    wrong = gt @ make_transform(np.eye(3), np.array([0.3, 0.0, 0.0]))   # every superpoint lands elsewhere
+    share_w, n_w = descriptor_agreement(wrong, src_sp, ref_sp, src_feats, feats, radius=0.2)
+    assert n_w < 10 and share_w < 0.2
+    far = make_transform(np.eye(3), np.array([10.0, 0.0, 0.0])) @ gt       # nothing overlaps
+    assert descriptor_agreement(far, src_sp, ref_sp, src_feats, feats, radius=0.05) == (0.0, 0)
+    assert descriptor_agreement(gt, np.zeros((0, 3)), ref_sp, np.zeros((0, 16)), feats, radius=0.05) == (0.0, 0)
+
+
 def test_trust_features_tell_a_right_pose_from_a_shifted_one():
     rng = np.random.default_rng(7)
     ref = room(rng)
@@ -126,7 +144,9 @@ def feats(rng: np.random.Generator, good: bool) -> dict[str, float]:
             "log_inliers": rng.normal(3.5 + g, 0.8), "log_mutual_inliers": rng.normal(2.5 + g, 0.8),
             "inlier_extent": rng.uniform(0.05, 0.4) if good else rng.uniform(0.0, 0.25),
             "free_space": rng.uniform(0.0, 0.2) if good else rng.uniform(0.0, 0.6),
-            "free_space_share": rng.uniform(0.0, 0.05) if good else rng.uniform(0.0, 0.2)}
+            "free_space_share": rng.uniform(0.0, 0.05) if good else rng.uniform(0.0, 0.2),
+            "descriptor_agreement": rng.uniform(0.2, 0.8) if good else rng.uniform(0.05, 0.4),
+            "log_descriptor_agreeing": rng.normal(4.5, 0.5) if good else rng.normal(3.2, 0.5)}
 
 
 def test_calibration_fit_thresholds_and_round_trip(tmp_path):
