@@ -62,19 +62,36 @@ def main() -> None:
     ap.add_argument("--rows-out", type=Path, default=None,
                     help="also write every pair's name, label and trust features here (JSON), for feature studies "
                          "without re-running the pipeline")
-    ap.add_argument("--from-rows", type=Path, default=None,
-                    help="refit from answers saved by --rows-out instead of running the pipeline")
+    ap.add_argument("--from-rows", type=Path, nargs="+", default=None,
+                    help="refit from answers saved by --rows-out instead of running the pipeline (several files: "
+                         "their rows together, e.g. two collections from different training scenes)")
     args = ap.parse_args()
     if args.from_rows is not None:
-        saved = json.loads(args.from_rows.read_text())
-        items, meta = saved["rows"], {**saved["meta"], "refit_from_rows": "python export/calibrate.py " +
-                                      " ".join(sys.argv[1:])}
+        items, meta = load_rows(args.from_rows)
+        meta["refit_from_rows"] = "python export/calibrate.py " + " ".join(sys.argv[1:])
     else:
         items, meta = collect(args)
     if args.rows_out is not None:
         args.rows_out.parent.mkdir(parents=True, exist_ok=True)
         args.rows_out.write_text(json.dumps({"meta": meta, "rows": items}))
     fit(args, items, meta)
+
+
+def load_rows(paths: list[Path]) -> tuple[list[dict], dict]:
+    """Rows saved by --rows-out -> (all rows, meta). One file keeps its meta; several are listed under
+    ``collections`` with the counts summed. A scene in two files would put one room on both sides of a
+    cross-validation split, so that is refused."""
+    saved = [json.loads(p.read_text()) for p in paths]
+    if len(saved) == 1:
+        return saved[0]["rows"], dict(saved[0]["meta"])
+    seen: set[str] = set()
+    for s, path in zip(saved, paths):
+        scenes = {part for it in s["rows"] for part in it["name"].split("-vs-")}
+        if scenes & seen:
+            raise SystemExit(f"{path}: scenes also in an earlier --from-rows file: {sorted(scenes & seen)[:5]}")
+        seen |= scenes
+    meta = {k: sum(int(s["meta"][k]) for s in saved) for k in ("pairs", "non_overlapping", "correct")}
+    return [it for s in saved for it in s["rows"]], {**meta, "collections": [s["meta"] for s in saved]}
 
 
 def collect(args: argparse.Namespace) -> tuple[list[dict], dict]:

@@ -25,12 +25,12 @@ class _Result:
         self.transformation = np.eye(4)
 
 
-def _pairs(n: int) -> list[dict[str, Any]]:
+def _pairs(n: int, first: int = 50_000) -> list[dict[str, Any]]:
     rng = np.random.default_rng(0)
     out = []
     for i in range(n):
         overlapping = i % 5 != 0
-        out.append({"name": f"scene{50_000 + i // 2}" + ("" if overlapping else f"-vs-scene{50_001 + i // 2}"),
+        out.append({"name": f"scene{first + i // 2}" + ("" if overlapping else f"-vs-scene{first + 1 + i // 2}"),
                     "src": rng.normal(size=(10, 3)), "ref": rng.normal(size=(10, 3)),
                     # half of the overlapping pairs have the identity (the stand-in's answer) as ground truth
                     "gt": (np.eye(4) if i % 2 else np.diag([1.0, -1.0, -1.0, 1.0])) if overlapping else None,
@@ -62,7 +62,7 @@ def stand_in(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> dict[str, Any]:
 
     monkeypatch.setattr(calibrate, "RegistrationPipeline", Pipeline)
     monkeypatch.setattr(calibrate, "ModelManifest", Manifest)
-    monkeypatch.setattr(calibrate, "trust_pairs", lambda seeds, n, frac, rng: _pairs(n))
+    monkeypatch.setattr(calibrate, "trust_pairs", lambda seeds, n, frac, rng: _pairs(n, seeds.start))
     seen["dir"] = tmp_path
     return seen
 
@@ -112,3 +112,18 @@ def test_from_rows_refits_without_the_pipeline_and_the_budget_moves_the_failed_t
     assert loose.meta["max_failed_correct"] == 0.5 and "--from-rows" in loose.meta["refit_from_rows"]
     trade = loose.meta["failed_threshold_tradeoff_out_of_fold"]
     assert trade["0.5"]["correct_failed"] >= trade["0.02"]["correct_failed"]
+
+
+def test_from_rows_takes_several_collections_and_refuses_a_scene_in_two(
+        stand_in: dict[str, Any], monkeypatch: pytest.MonkeyPatch) -> None:
+    d = stand_in["dir"]
+    a, b = d / "a.json", d / "b.json"
+    _run(monkeypatch, "--model-dir", str(d), "--pairs", "60", "--folds", "2", "--threads", "1", "--rows-out", str(a))
+    _run(monkeypatch, "--model-dir", str(d), "--pairs", "60", "--folds", "2", "--threads", "1",
+         "--first-seed", "51000", "--rows-out", str(b))
+    _run(monkeypatch, "--model-dir", str(d), "--folds", "2", "--from-rows", str(a), str(b))
+    merged = Calibration.load(d / "calibration.json")
+    n_a, n_b = (len(json.loads(p.read_text())["rows"]) for p in (a, b))
+    assert merged.meta["pairs"] == n_a + n_b and len(merged.meta["collections"]) == 2
+    with pytest.raises(SystemExit, match="scenes also in an earlier"):
+        _run(monkeypatch, "--model-dir", str(d), "--folds", "2", "--from-rows", str(a), str(a))
