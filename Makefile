@@ -83,6 +83,8 @@ bench: install-dev                ## every benchmark, as the committed bench/res
 	$(BIN)/python bench/rgbd_hypotheses.py
 	$(BIN)/python bench/escalation.py --threads 1
 	$(BIN)/python bench/real_timing.py
+	if [ -f runs/cal-desc/rows.json ]; then $(BIN)/python bench/calibration_rows.py runs/cal-desc/rows.json; \
+	else echo "bench/calibration_rows.py skipped: runs/cal-desc/rows.json comes from export/calibrate.py --rows-out"; fi
 	$(BIN)/python bench/readme_examples.py
 	$(BIN)/python bench/report.py
 
