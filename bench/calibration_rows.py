@@ -71,7 +71,8 @@ def main() -> None:
     k = np.array([support_k(r["features"]["support"]) for r in rows])
 
     def split(mask: np.ndarray) -> dict[str, int]:
-        return {"total": int(mask.sum()), **{f"support_{v}": int((mask & (k == v)).sum()) for v in ("8", "3", "either")}}
+        by_k = {f"support_{v}": int((mask & (k == v)).sum()) for v in ("8", "3", "either")}
+        return {"total": int(mask.sum()), **by_k}
     res = {"summary": {"pairs": len(rows), "correct": int(y.sum()), "non_overlapping": int(none.sum()),
                        "feature_sets": sets,
                        "committed_correct_marked_failed": split(y & committed_failed),

@@ -11,6 +11,7 @@ from numpy.typing import NDArray
 
 from service.errors import ModelContractError
 
+
 def _libm() -> Any:
     try:
         lib = ctypes.CDLL(ctypes.util.find_library("m") or "libm.so.6")
@@ -50,12 +51,13 @@ class OrtGraph:
     """A loaded graph: ``run(**inputs)`` -> dict of outputs; inputs are cast to the declared dtypes.
 
     Denormal floats are flushed inside the graphs (a trained model's Sinkhorn plans are full of tiny
-    probabilities; with denormals the two graphs took about 3x as long on the real 3DMatch pairs), but only there: onnxruntime's
-    ``session.set_denormal_as_zero`` also sets flush-to-zero / denormals-are-zero on the thread that creates
-    the session, and threads inherit it, so every NumPy and SciPy call after loading would run with denormals
-    flushed. That is wrong arithmetic for the rest of the process, and scipy's cKDTree crashed (a stack
-    overflow, SIGSEGV) building a tree on a real 3DMatch cloud under it. So the creating thread's floating-point
-    environment is put back after loading, and each ``run`` switches to the flushing one only for the call."""
+    probabilities; with denormals the two graphs took about 3x as long on the real 3DMatch pairs), but only
+    there: onnxruntime's ``session.set_denormal_as_zero`` also sets flush-to-zero / denormals-are-zero on the
+    thread that creates the session, and threads inherit it, so every NumPy and SciPy call after loading would
+    run with denormals flushed. That is wrong arithmetic for the rest of the process, and scipy's cKDTree
+    crashed (a stack overflow, SIGSEGV) building a tree on a real 3DMatch cloud under it. So the creating
+    thread's floating-point environment is put back after loading, and each ``run`` switches to the flushing
+    one only for the call."""
 
     def __init__(self, path: str, spec: Mapping[str, Any], threads: int, name: str) -> None:
         so = ort.SessionOptions()
