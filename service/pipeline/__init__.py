@@ -227,7 +227,7 @@ class RegistrationPipeline:
         schedule = DdimSchedule.from_manifest(self.manifest.data["schedule"], num_steps)
         feats = {"src_feats": bb["src_feats"], "ref_feats": bb["ref_feats"],
                  "src_points_c": src.points_c, "ref_points_c": ref.points_c}
-        desc = Descriptors(bb["src_feats"], bb["ref_feats"], ref.points_c, float(cfg["preprocess"]["coarse_voxel"]))
+        desc = Descriptors.of(bb["src_feats"], bb["ref_feats"], ref.points_c, cfg["preprocess"]["coarse_voxel"])
         if voxel_size:
             vs, vs_source = float(voxel_size), "request"
         else:   # automatic: the trained grid, or the scan's own spacing when it is sparser (fitness threshold 2 vs)

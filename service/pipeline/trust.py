@@ -52,13 +52,30 @@ SHARPNESS_VOXELS = 8.0
 DESCRIPTOR_TOP = 3             # descriptor_agreement: a geometric neighbour among this many most similar descriptors
 
 
+DESCRIPTOR_NEIGHBOURS = 3      # descriptor_agreement: target superpoints within the radius a source one may agree with
+
+
+def _unit_rows(x: NDArray[np.floating]) -> F64:
+    x = np.asarray(x, np.float64)
+    return x / (np.linalg.norm(x, axis=1, keepdims=True) + 1e-12)
+
+
 @dataclass(frozen=True)
 class Descriptors:
-    """The backbone's superpoint features of one pair, for descriptor_agreement."""
-    src_feats: NDArray[np.floating]            # (N, d)
-    ref_feats: NDArray[np.floating]            # (M, d)
-    ref_superpoints: NDArray[np.floating]      # (M, 3), target frame (re-centred)
+    """The backbone's superpoint features of one pair, prepared once per request for descriptor_agreement
+    (which runs for every hypothesis ranked and for the answer): unit rows and the target superpoints' tree."""
+    src_unit: F64                              # (N, d) source features, unit length
+    ref_unit: F64                              # (M, d) target features, unit length
+    ref_tree: cKDTree                          # over the (M, 3) target superpoints (re-centred frame)
     radius: float                              # m: superpoints this close overlap (the superpoint grid)
+
+    @classmethod
+    def of(cls, src_feats: NDArray[np.floating], ref_feats: NDArray[np.floating],
+           ref_superpoints: NDArray[np.floating], radius: float) -> "Descriptors":
+        return cls(_unit_rows(src_feats), _unit_rows(ref_feats), cKDTree(np.asarray(ref_superpoints, np.float64)),
+                   float(radius))
+
+
 # Why a confidence is low, in words: per feature, its natural direction (+1: higher means a better answer) and
 # what a bad value of it means. Calibration.reasons reports a feature only when the fitted weight has its
 # natural sign: with correlated features a weight can flip (fitness's does), and "fitness is high, so the
@@ -124,34 +141,29 @@ def free_space(points: F64, other: F64, other_tree: cKDTree, far: float, margin:
     return n_far / int(inside.sum()), n_far / len(points)
 
 
-def descriptor_agreement(transform: F64, src_superpoints: NDArray[np.floating], ref_superpoints: NDArray[np.floating],
-                         src_feats: NDArray[np.floating], ref_feats: NDArray[np.floating], radius: float,
+def descriptor_agreement(transform: F64, src_superpoints: NDArray[np.floating], desc: Descriptors,
                          top: int = DESCRIPTOR_TOP) -> tuple[float, int]:
     """Do the superpoints the pose puts on each other also look alike to the backbone?
 
-    Source superpoints moved by ``transform`` that land within ``radius`` of a target superpoint overlap
-    geometrically; such a superpoint *agrees* when one of those target superpoints (its 3 nearest within the
-    radius) is among the ``top`` most similar target descriptors of its row (cosine of the backbone features).
-    A right pose puts matching surfaces on each other, so their descriptors (trained to match) agree; a wrong
-    pose that lines up a floor or a wall puts look-alike but not matching superpoints together, whose rank
-    among hundreds of similar planar descriptors is near random. -> (agreeing / overlapping, agreeing);
-    (0, 0) when nothing overlaps."""
-    if len(src_superpoints) == 0 or len(ref_superpoints) == 0:
+    Source superpoints moved by ``transform`` that land within ``desc.radius`` of a target superpoint overlap
+    geometrically; such a superpoint *agrees* when one of those target superpoints (its DESCRIPTOR_NEIGHBOURS
+    nearest within the radius) is among the ``top`` most similar target descriptors of its row (cosine of the
+    backbone features). A right pose puts matching surfaces on each other, so their descriptors (trained to
+    match) agree; a wrong pose that lines up a floor or a wall puts look-alike but not matching superpoints
+    together, whose rank among hundreds of similar planar descriptors is near random.
+    -> (agreeing / overlapping, agreeing); (0, 0) when nothing overlaps."""
+    m = desc.ref_tree.n
+    if len(src_superpoints) == 0 or m == 0:
         return 0.0, 0
     moved = _apply(transform, src_superpoints)
-    d, j = cKDTree(np.asarray(ref_superpoints, np.float64)).query(moved, k=min(3, len(ref_superpoints)),
-                                                                    distance_upper_bound=radius)
+    d, j = desc.ref_tree.query(moved, k=min(DESCRIPTOR_NEIGHBOURS, m), distance_upper_bound=desc.radius)
     d, j = d.reshape(len(moved), -1), j.reshape(len(moved), -1)
     near = np.isfinite(d)
     rows = np.flatnonzero(near.any(1))
     if len(rows) == 0:
         return 0.0, 0
-    fs = np.asarray(src_feats, np.float64)[rows]
-    fr = np.asarray(ref_feats, np.float64)
-    fs /= np.linalg.norm(fs, axis=1, keepdims=True) + 1e-12
-    fr = fr / (np.linalg.norm(fr, axis=1, keepdims=True) + 1e-12)
-    sim = fs @ fr.T                                                        # (overlapping, M)
-    kth = -np.partition(-sim, min(top, sim.shape[1]) - 1, axis=1)[:, min(top, sim.shape[1]) - 1]
+    sim = desc.src_unit[rows] @ desc.ref_unit.T                           # (overlapping, M)
+    kth = -np.partition(-sim, min(top, m) - 1, axis=1)[:, min(top, m) - 1]
     jj = np.where(near[rows], j[rows], 0)
     s_near = np.where(near[rows], np.take_along_axis(sim, jj, 1), -np.inf)
     agree = int((s_near.max(1) >= kth).sum())
@@ -180,9 +192,7 @@ def trust_features(transform: F64, src_points: F64, ref_points: F64, src_tree: c
     b = _apply(np.linalg.inv(transform), ref_points[::max(1, len(ref_points) // FREE_SPACE_POINTS)])
     fs_a = free_space(a, ref_points, ref_tree, FREE_SPACE_VOXELS * vs)
     fs_b = free_space(b, src_points, src_tree, FREE_SPACE_VOXELS * vs)
-    da = (0.0, 0) if descriptors is None else descriptor_agreement(
-        transform, src_superpoints, descriptors.ref_superpoints, descriptors.src_feats, descriptors.ref_feats,
-        descriptors.radius)
+    da = (0.0, 0) if descriptors is None else descriptor_agreement(transform, src_superpoints, descriptors)
     return {"fitness": float(fitness), "sharpness": on / near if near else 0.0,
             "support": float(support) / max(1, num_hypotheses),
             "log_inliers": float(np.log1p(mask.sum())), "log_mutual_inliers": float(np.log1p((mask & mutual).sum())),

@@ -8,9 +8,9 @@ import pytest
 from scipy.spatial import cKDTree
 
 from service.pipeline.pose import apply_transform, extract_correspondences, make_transform
-from service.pipeline.trust import (FEATURES, Calibration, auroc, choose_thresholds, descriptor_agreement,
-                                    fit_logistic, free_space, inlier_extent, mutual_mask, out_of_fold_logits,
-                                    reliability, trust_features)
+from service.pipeline.trust import (FEATURES, Calibration, Descriptors, auroc, choose_thresholds,
+                                    descriptor_agreement, fit_logistic, free_space, inlier_extent, mutual_mask,
+                                    out_of_fold_logits, reliability, trust_features)
 from tests.conftest import random_rigid
 
 
@@ -108,14 +108,15 @@ def test_descriptor_agreement_is_high_for_the_right_pose_and_low_for_a_wrong_one
     gt = random_rigid(rng)
     src_sp = apply_transform(np.linalg.inv(gt), ref_sp[:80]) + rng.normal(0, 0.01, (80, 3))
     src_feats = feats[:80] + rng.normal(0, 0.3, (80, 16))               # the same surfaces, noisy descriptors
-    share, n = descriptor_agreement(gt, src_sp, ref_sp, src_feats, feats, radius=0.05)
+    share, n = descriptor_agreement(gt, src_sp, Descriptors.of(src_feats, feats, ref_sp, radius=0.05))
     assert share > 0.9 and n > 70
     wrong = gt @ make_transform(np.eye(3), np.array([0.3, 0.0, 0.0]))   # every superpoint lands elsewhere
-    share_w, n_w = descriptor_agreement(wrong, src_sp, ref_sp, src_feats, feats, radius=0.2)
+    share_w, n_w = descriptor_agreement(wrong, src_sp, Descriptors.of(src_feats, feats, ref_sp, radius=0.2))
     assert n_w < 10 and share_w < 0.2
     far = make_transform(np.eye(3), np.array([10.0, 0.0, 0.0])) @ gt       # nothing overlaps
-    assert descriptor_agreement(far, src_sp, ref_sp, src_feats, feats, radius=0.05) == (0.0, 0)
-    assert descriptor_agreement(gt, np.zeros((0, 3)), ref_sp, np.zeros((0, 16)), feats, radius=0.05) == (0.0, 0)
+    assert descriptor_agreement(far, src_sp, Descriptors.of(src_feats, feats, ref_sp, radius=0.05)) == (0.0, 0)
+    no_src = Descriptors.of(np.zeros((0, 16)), feats, ref_sp, radius=0.05)
+    assert descriptor_agreement(gt, np.zeros((0, 3)), no_src) == (0.0, 0)
 
 
 def test_trust_features_tell_a_right_pose_from_a_shifted_one():
