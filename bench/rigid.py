@@ -34,12 +34,12 @@ from bench.common import load_average, machine, pyplot, recall_bars, write_resul
 from models.data.trust_pairs import random_motion  # noqa: E402
 from service.pipeline import DEFAULT_HYPOTHESES, RegistrationPipeline  # noqa: E402
 from service.pipeline.parse import parse_cloud  # noqa: E402
-from service.pipeline.pose import apply_transform, rotation_error_deg  # noqa: E402
+from service.pipeline.pose import apply_transform, fitness_rmse, rotation_error_deg  # noqa: E402
 from service.settings import DEFAULT_MODEL_DIR  # noqa: E402
 
 REAL = ROOT.parent / "shared" / "data" / "real" / "3dmatch_redkitchen"
 RRE_MAX, RTE_MAX, INLIER_DIST = 15.0, 0.3, 0.1
-COVER_DIST, COVER_POINTS = 0.05, 20_000      # coverage: source points within 5 cm of the target (2 x 2.5 cm voxel)
+COVER_DIST, COVER_POINTS = 0.05, 20_000      # coverage (fitness of a source subsample): within 5 cm (2 x 2.5 cm voxel)
 
 
 def real_pairs(rng: np.random.Generator, motions: int) -> list[dict[str, Any]]:
@@ -80,12 +80,6 @@ def synthetic_pairs(count: int, lo: float, hi: float, rng: np.random.Generator,
 
 def errors(est: np.ndarray, gt: np.ndarray) -> tuple[float, float]:
     return rotation_error_deg(est[:3, :3], gt[:3, :3]), float(np.linalg.norm(est[:3, 3] - gt[:3, 3]))
-
-
-def coverage(transform: np.ndarray, src_sub: np.ndarray, ref_tree: cKDTree, dist: float = COVER_DIST) -> float:
-    """Share of the source points (a subsample) within ``dist`` of the target under ``transform``."""
-    d, _ = ref_tree.query(apply_transform(transform, src_sub), k=1, distance_upper_bound=dist)
-    return float(np.isfinite(d).mean())
 
 
 def inlier_ratio(src: np.ndarray, ref: np.ndarray, corr: np.ndarray, gt: np.ndarray) -> float:
@@ -213,13 +207,13 @@ def main() -> None:
         for k, p in enumerate(pairs):
             ref_tree = cKDTree(p["ref"])
             src_sub = np.asarray(p["src"])[::max(1, len(p["src"]) // COVER_POINTS)]
-            gt_cov = coverage(p["gt"], src_sub, ref_tree)
+            gt_cov = fitness_rmse(src_sub, ref_tree, p["gt"], COVER_DIST)[0]
             entry: dict[str, Any] = {"name": p["name"], "overlap": round(float(p["overlap"]), 4),
                                      "gt_coverage": round(gt_cov, 4)}
             for mname, fn in methods.items():
                 out = fn(p)
                 rre, rte = errors(out["T"], p["gt"])
-                cov = coverage(out["T"], src_sub, ref_tree)
+                cov = fitness_rmse(src_sub, ref_tree, out["T"], COVER_DIST)[0]
                 rows_by[mname].append({"rre": rre, "rte": rte, "ir": out["ir"], "time_s": out["time_s"],
                                        "coverage": cov, "gt_coverage": gt_cov})
                 entry[mname] = {"rre_deg": round(rre, 3), "rte_m": round(rte, 4), "inlier_ratio": round(out["ir"], 4),

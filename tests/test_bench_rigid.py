@@ -1,19 +1,20 @@
-"""bench/rigid.py's own arithmetic: coverage and the "fits better than the truth" count (no model, no Open3D)."""
+"""bench/rigid.py's own arithmetic: the "fits better than the truth" count (no model, no Open3D)."""
 from __future__ import annotations
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-from bench.rigid import RRE_MAX, coverage, summarise
-from service.pipeline.pose import make_transform
+from bench.rigid import COVER_DIST, RRE_MAX, summarise
+from service.pipeline.pose import fitness_rmse, make_transform
 
 
 def test_coverage_of_the_true_pose_and_of_a_shifted_one():
+    """The coverage column is the service's fitness of a source subsample at COVER_DIST."""
     rng = np.random.default_rng(0)
     ref = rng.uniform(0, 1, (3000, 3))
     tree = cKDTree(ref)
-    assert coverage(np.eye(4), ref[::3], tree) == 1.0
-    assert coverage(make_transform(np.eye(3), np.array([5.0, 0, 0])), ref[::3], tree) == 0.0
+    assert fitness_rmse(ref[::3], tree, np.eye(4), COVER_DIST)[0] == 1.0
+    assert fitness_rmse(ref[::3], tree, make_transform(np.eye(3), np.array([5.0, 0, 0])), COVER_DIST)[0] == 0.0
 
 
 def test_summarise_counts_failures_the_geometry_prefers():
