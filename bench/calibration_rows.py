@@ -24,8 +24,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench.common import pyplot, write_results  # noqa: E402
-from service.pipeline.trust import (FEATURES, auroc, choose_thresholds, out_of_fold_confidence,  # noqa: E402
-                                    reliability)
+from export.calibrate import scene_group  # noqa: E402
+from service.pipeline.trust import (FEATURES, auroc, choose_thresholds, feature_matrix,  # noqa: E402
+                                    out_of_fold_confidence, reliability)
 
 DESCRIPTOR_FEATURES = ("descriptor_agreement", "log_descriptor_agreeing")
 
@@ -40,11 +41,10 @@ def support_k(support: float) -> str:
 
 def evaluate(rows: list[dict[str, Any]], names: tuple[str, ...], budget: float, folds: int, l2: float
              ) -> tuple[dict[str, Any], np.ndarray]:
-    x = np.array([[r["features"][k] for k in names] for r in rows], dtype=np.float64)
+    x = feature_matrix([r["features"] for r in rows], names)
     y = np.array([bool(r["correct"]) for r in rows])
     none = np.array([not r["overlapping"] for r in rows])
-    groups = [r["name"].split("-vs-")[0] for r in rows]
-    conf, _ = out_of_fold_confidence(x, y.astype(np.float64), groups, folds, l2)
+    conf, _ = out_of_fold_confidence(x, y.astype(np.float64), [scene_group(r["name"]) for r in rows], folds, l2)
     failed = conf < choose_thresholds(conf, y, budget)["failed"]
     return {"features": list(names), "auroc": auroc(conf, y), "ece": reliability(conf, y)[0],
             "correct_failed": float(failed[y].mean()), "non_overlapping_failed": float(failed[none].mean())}, failed
@@ -61,11 +61,10 @@ def main() -> None:
     saved = [json.loads(p.read_text()) for p in args.rows]
     rows = [r for s in saved for r in s["rows"]]
     base = tuple(k for k in FEATURES if k not in DESCRIPTOR_FEATURES)
-    sets = {}
-    for name, names in (("committed", tuple(FEATURES)), ("without_descriptor_features", base)):
-        sets[name], failed = evaluate(rows, names, args.max_failed_correct, args.folds, args.l2)
-        if name == "committed":
-            committed_failed = failed
+    sets: dict[str, Any] = {}
+    sets["committed"], committed_failed = evaluate(rows, tuple(FEATURES), args.max_failed_correct, args.folds,
+                                                   args.l2)
+    sets["without_descriptor_features"], _ = evaluate(rows, base, args.max_failed_correct, args.folds, args.l2)
     y = np.array([bool(r["correct"]) for r in rows])
     none = np.array([not r["overlapping"] for r in rows])
     k = np.array([support_k(r["features"]["support"]) for r in rows])

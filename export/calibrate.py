@@ -77,6 +77,12 @@ def main() -> None:
     fit(args, items, meta)
 
 
+def scene_group(name: str) -> str:
+    """A calibration pair's cross-validation group: its scene; a non-overlapping pair ("a-vs-b") goes with
+    its first scene."""
+    return name.split("-vs-")[0]
+
+
 def load_rows(paths: list[Path]) -> tuple[list[dict], dict]:
     """Rows saved by --rows-out -> (all rows, meta). One file keeps its meta; several are listed under
     ``collections`` with the counts summed. A scene in two files would put one room on both sides of a
@@ -123,7 +129,7 @@ def collect(args: argparse.Namespace) -> tuple[list[dict], dict]:
 def fit(args: argparse.Namespace, items: list[dict], meta: dict) -> None:
     """Fit, report the failed-threshold trade-off, write <model-dir>/calibration.json."""
     rows, labels = [it["features"] for it in items], [bool(it["correct"]) for it in items]
-    groups = [it["name"].split("-vs-")[0] for it in items]     # a non-overlapping pair goes with its first scene
+    groups = [scene_group(it["name"]) for it in items]
     cal = Calibration.fit(rows, labels, {**meta, "max_failed_correct": args.max_failed_correct}, groups=groups,
                           folds=args.folds, l2=args.l2, max_failed_correct=args.max_failed_correct)
     conf = [cal.confidence(r) for r in rows]

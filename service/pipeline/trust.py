@@ -249,9 +249,9 @@ def out_of_fold_logits(x: F64, y: F64, groups: Sequence[Any], folds: int = 5, l2
     return z
 
 
-def feature_matrix(rows: Sequence[dict[str, float]]) -> F64:
-    """trust_features dicts -> (n, len(FEATURES)) raw feature matrix, in FEATURES order."""
-    return np.array([[r[k] for k in FEATURES] for r in rows], dtype=np.float64)
+def feature_matrix(rows: Sequence[dict[str, float]], names: Sequence[str] = FEATURES) -> F64:
+    """trust_features dicts -> (n, len(names)) raw feature matrix, in ``names`` order (default FEATURES)."""
+    return np.array([[r[k] for k in names] for r in rows], dtype=np.float64)
 
 
 def out_of_fold_confidence(x: NDArray[np.float64], y: NDArray[np.float64], groups: Sequence[Any], folds: int,
