@@ -2,9 +2,10 @@
 
     python bench/nonrigid_tuning.py     # -> bench/results/nonrigid-tuning.json
 
-Sweeps ``match_threshold`` with and without the local-consistency filter at S = 1 on pairs from sequences
-90,000.. (training seed range, past the 600 sequences trained on) and reports IR / NFMR / AccR per setting.
-The exported default (``--set flow.match_threshold=...`` in ``make export-nonrigid``) is the best NFMR here.
+Sweeps ``match_threshold`` without the local-consistency filter, with it, and with it plus the anchor refinement
+(``flow.refine``: each anchor's target from its local rigid motion), at S = 1 on pairs from sequences 90,000..
+(training seed range, past the sequences trained on) and reports IR / NFMR / AccS / AccR per setting. The
+exported defaults (``--set flow....`` in ``make export-nonrigid``) are the best NFMR + IR here.
 """
 from __future__ import annotations
 
@@ -30,7 +31,7 @@ TUNING_SEEDS = range(90_000, 91_000)
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--model-dir", type=Path, default=DEFAULT_NONRIGID_MODEL_DIR)
-    ap.add_argument("--pairs-per-split", type=int, default=8)
+    ap.add_argument("--pairs-per-split", type=int, default=20)
     ap.add_argument("--thresholds", type=float, nargs="+", default=[0.0, 0.05, 0.1])
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "nonrigid-tuning.json")
@@ -38,18 +39,18 @@ def main() -> None:
     pipe = NonRigidPipeline.load(args.model_dir, threads=args.threads)
     pairs = {k: test_pairs(lo, hi, args.pairs_per_split, TUNING_SEEDS) for k, (lo, hi) in MATCH_SPLITS.items()}
     rows = []
-    for consistency in (False, True):
-        pipe.flow_cfg["consistency"] = consistency
+    for consistency, refine in ((False, False), (True, False), (True, True)):
+        pipe.flow_cfg.update(consistency=consistency, refine=refine)
         for thr in args.thresholds:
-            row: dict = {"consistency": consistency, "match_threshold": thr}
+            row: dict = {"consistency": consistency, "refine": refine, "match_threshold": thr}
             for split, ps in pairs.items():
                 ms = [correspondence_metrics(p, (r := pipe.register(p.src, p.ref, num_steps=1, match_threshold=thr))
                                              .correspondences[:, :2].astype(int), r.flow.astype(np.float64)) for p in ps]
                 row[split] = {m: round(float(np.mean([x[m] for x in ms])), 4)
-                              for m in ("ir", "nfmr", "acc_r", "num_correspondences")}
+                              for m in ("ir", "nfmr", "acc_s", "acc_r", "num_correspondences")}
             rows.append(row)
             print(json.dumps(row), flush=True)
-    best = max(rows, key=lambda r: r["4dmatch"]["nfmr"] + r["4dlomatch"]["nfmr"])
+    best = max(rows, key=lambda r: r["4dmatch"]["nfmr"] + r["4dlomatch"]["nfmr"] + r["4dmatch"]["ir"])
     out = {"rows": rows, "best": best, "pairs_per_split": args.pairs_per_split, "seeds": "90000..",
            "model": pipe.info()["model_name"] + " " + pipe.info()["version"],
            "command": "python bench/nonrigid_tuning.py " + " ".join(sys.argv[1:])}

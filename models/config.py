@@ -86,6 +86,11 @@ class FlowConfig:
     knn: int = 3                       # anchors per point in the inverse-distance interpolation (official: 3)
     max_anchor_distance: float = 0.1   # m; farther anchors get no weight (official NFMR rule)
     consistency: bool = True           # drop correspondences their neighbours disagree with (service.pipeline.nonrigid)
+    refine: bool = True                # anchors from each one's local rigid motion (service.pipeline.nonrigid.refine_anchors)
+    refine_neighbours: int = 32        # anchors in each local fit
+    refine_sigma: float = 0.12         # m; Gaussian weight width of a neighbour in the local fit
+    refine_cut: float = 0.08           # m; neighbours (and anchors) the local fit misses by more are left out
+    refine_rounds: int = 4             # refits without the neighbours missed by more than refine_cut
 
 
 class NestedConfig:

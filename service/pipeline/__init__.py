@@ -138,14 +138,18 @@ def backbone_feed(src: CloudInputs, ref: CloudInputs) -> dict[str, NDArray[np.fl
             "ref_points_c": ref.points_c, "ref_normals_c": ref.normals_c}
 
 
-def _input_index(ci: CloudInputs, sp_idx: NDArray[np.float64], tree: cKDTree) -> NDArray[np.int64]:
-    """Superpoint indices -> index of an uploaded point in the fine voxel nearest to each superpoint."""
+def _fine_index(ci: CloudInputs, sp_idx: NDArray[np.float64], tree: cKDTree) -> NDArray[np.int64]:
+    """Superpoint indices -> index of the fine voxel point nearest to each superpoint (``tree`` on points_f)."""
     if len(sp_idx) == 0:
         return np.zeros(0, dtype=np.int64)
-    _, j = tree.query(ci.points_c[sp_idx.astype(np.int64)])
+    return np.asarray(tree.query(ci.points_c[sp_idx.astype(np.int64)])[1], dtype=np.int64)
+
+
+def _input_index(ci: CloudInputs, sp_idx: NDArray[np.float64], tree: cKDTree) -> NDArray[np.int64]:
+    """Superpoint indices -> index of an uploaded point in the fine voxel nearest to each superpoint."""
     if ci.points_f_index is None:
         raise RuntimeError("CloudInputs built without points_f_index")
-    return ci.points_f_index[np.asarray(j, dtype=np.int64)]
+    return ci.points_f_index[_fine_index(ci, sp_idx, tree)]
 
 
 def prepare_checked(points: NDArray[np.float64], pre: dict[str, Any], field_name: str) -> CloudInputs:

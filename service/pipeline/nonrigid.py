@@ -18,7 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from service.pipeline import Progress, _input_index, _Timer, backbone_feed, prepare_checked
+from service.pipeline import Progress, _fine_index, _Timer, backbone_feed, prepare_checked
 from service.pipeline.ddim import DdimSchedule
 from service.pipeline.manifest import ModelManifest
 from service.pipeline.pose import apply_transform, extract_correspondences, make_transform, ransac_rigid
@@ -26,16 +26,19 @@ from service.pipeline.preprocess import CloudInputs
 from service.pipeline.sampler import sample
 
 F64 = NDArray[np.float64]
-FLOW_DEFAULTS = {"match_threshold": 0.1, "knn": 3, "max_anchor_distance": 0.1, "consistency": True}
+FLOW_DEFAULTS = {"match_threshold": 0.1, "knn": 3, "max_anchor_distance": 0.1, "consistency": True,
+                 "refine": False, "refine_neighbours": 32, "refine_sigma": 0.12, "refine_cut": 0.08, "refine_rounds": 4}
 RIGID_ITERATIONS = 20000
 
 
 def interpolate_flow(points: F64, anchors: F64, anchor_flow: F64, k: int, max_distance: float,
-                     fallback: F64) -> tuple[F64, NDArray[np.bool_]]:
+                     fallback: F64, rotations: F64 | None = None) -> tuple[F64, NDArray[np.bool_]]:
     """Inverse-distance blend of the k nearest anchor flows; anchors beyond ``max_distance`` get no weight.
 
     points (n, 3), anchors (a, 3), anchor_flow (a, 3), fallback (n, 3) used where no anchor is close enough
-    -> flow (n, 3), supported (n,) bool."""
+    -> flow (n, 3), supported (n,) bool. With ``rotations`` (a, 3, 3), each anchor's local rigid motion, an anchor
+    predicts the flow at x as anchor_flow + (R - I)(x - anchor) instead of its own flow alone (a blend of local
+    motions, as in embedded deformation), which follows bends between anchors."""
     n = len(points)
     if len(anchors) == 0:
         return fallback.copy(), np.zeros(n, dtype=bool)
@@ -46,7 +49,11 @@ def interpolate_flow(points: F64, anchors: F64, anchor_flow: F64, k: int, max_di
     total = w.sum(1)
     supported = total > 0
     flow = fallback.copy()
-    flow[supported] = np.einsum("nk,nkd->nd", w[supported] / total[supported, None], anchor_flow[idx[supported]])
+    pred = anchor_flow[idx[supported]]                                     # (s, k, 3)
+    if rotations is not None:
+        rel = points[supported, None, :] - anchors[idx[supported]]
+        pred = pred + np.einsum("skij,skj->ski", rotations[idx[supported]] - np.eye(3), rel)
+    flow[supported] = np.einsum("nk,nkd->nd", w[supported] / total[supported, None], pred)
     return flow, supported
 
 
@@ -75,6 +82,53 @@ def consistent(p: F64, q: F64, k: int = 8, radius: float = 0.25, tol: float = 0.
         good = (agree & voters).sum(1)
         keep = keep & (good >= 2) & (good >= min_ratio * np.maximum(voters.sum(1), 1))
     return keep
+
+
+def batched_kabsch(p: F64, q: F64, w: F64) -> tuple[F64, F64]:
+    """Weighted rigid fits of many small point sets at once: (K, k, 3), (K, k, 3), (K, k) -> R (K, 3, 3), t (K, 3)
+    minimising sum_j w_j |R p_j + t - q_j|^2 for each of the K sets (reflection-corrected Kabsch)."""
+    ws = w.sum(1, keepdims=True) + 1e-12
+    mp = np.einsum("nk,nkd->nd", w, p) / ws
+    mq = np.einsum("nk,nkd->nd", w, q) / ws
+    h = np.einsum("nk,nki,nkj->nij", w, p - mp[:, None], q - mq[:, None])
+    u, _, vt = np.linalg.svd(h)
+    v, ut = np.swapaxes(vt, 1, 2), np.swapaxes(u, 1, 2)
+    d = np.sign(np.linalg.det(v @ ut))
+    d[d == 0] = 1.0
+    rot = v @ (np.eye(3) * np.stack([np.ones_like(d), np.ones_like(d), d], 1)[:, None, :]) @ ut
+    return rot, mq - np.einsum("nij,nj->ni", rot, mp)
+
+
+def refine_anchors(p: F64, q: F64, conf: F64, neighbours: int = 32, sigma: float = 0.12, cut: float = 0.08,
+                   rounds: int = 4) -> tuple[F64, NDArray[np.bool_], F64, F64]:
+    """Sub-superpoint anchor positions from the local motion around each anchor: (K, 3), (K, 3), (K,) ->
+    refined q (K, 3), keep (K,) bool, and each anchor's local motion R (K, 3, 3), t (K, 3).
+
+    A superpoint correspondence is only as precise as the 5 cm superpoint grid: a right match lands up to half a
+    spacing from the true position (on 4DMatch-like training-range pairs 45 % of the matches lie within 4 cm,
+    66 % within 8 cm). A smooth deformation is locally rigid, so each anchor's own motion is fitted, by weighted
+    Kabsch, to its ``neighbours`` nearest anchors (Gaussian weight of width ``sigma`` in the source, times the
+    plan confidence), and refitted ``rounds`` times without the neighbours the fit misses by more than ``cut``;
+    the anchor's target becomes R p + t, which averages the grid error of many matches. An anchor that its own
+    local motion misses by more than ``cut`` disagrees with its neighbourhood and is dropped. (GeoTransformer
+    and Lepard refine with learned point-level matching inside matched patches; our backbone has no point-level
+    features, so this geometric step stands in for it.)"""
+    n = len(p)
+    keep = np.ones(n, dtype=bool)
+    if n < 4:
+        return q.copy(), keep, np.tile(np.eye(3), (n, 1, 1)), q - p
+    k = min(neighbours, n)
+    d, nn = cKDTree(p).query(p, k=k)
+    prior = np.exp(-d ** 2 / (2 * sigma ** 2)) * np.maximum(conf[nn], 1e-6)
+    pn, qn, w = p[nn], q[nn], prior
+    for r in range(rounds + 1):
+        rot, t = batched_kabsch(pn, qn, w)
+        if r < rounds:
+            miss = np.linalg.norm(np.einsum("nij,nkj->nki", rot, pn) + t[:, None] - qn, axis=2)
+            w = prior * (miss < cut)
+    refined = np.einsum("nij,nj->ni", rot, p) + t
+    keep = np.linalg.norm(refined - q, axis=1) < cut
+    return refined, keep, rot, t
 
 
 @dataclass
@@ -144,6 +198,18 @@ class NonRigidPipeline:
             if self.flow_cfg["consistency"]:
                 ok = consistent(p, q)
                 corr, p, q = corr[ok], p[ok], q[ok]
+            src_tree, ref_tree = cKDTree(src.points_f), cKDTree(ref.points_f)
+            src_f = _fine_index(src, corr[:, 0], src_tree)
+            rot = None
+            if self.flow_cfg["refine"]:
+                fc = self.flow_cfg
+                p = src.points_f[src_f].astype(np.float64)        # the source point the answer reports
+                q, ok, rot, _ = refine_anchors(p, q, corr[:, 2], int(fc["refine_neighbours"]), float(fc["refine_sigma"]),
+                                       float(fc["refine_cut"]), int(fc["refine_rounds"]))
+                corr, p, q, src_f, rot = corr[ok], p[ok], q[ok], src_f[ok], rot[ok]
+                ref_f = ref_tree.query(q - (c_ref - c_src))[1]   # the target point nearest the refined anchor
+            else:
+                ref_f = _fine_index(ref, corr[:, 1], ref_tree)
             if len(corr) >= 3:
                 rr = ransac_rigid(p, q, corr[:, 2], float(self.config["pose"]["inlier_threshold"]), RIGID_ITERATIONS,
                                   np.random.default_rng([seed, 1]))
@@ -153,9 +219,10 @@ class NonRigidPipeline:
             pts = src64 - c_src
             flow, supported = interpolate_flow(pts, p, q - p, int(self.flow_cfg["knn"]),
                                                float(self.flow_cfg["max_anchor_distance"]),
-                                               apply_transform(rigid_c, pts) - pts)
-            src_idx = _input_index(src, corr[:, 0], cKDTree(src.points_f))
-            ref_idx = _input_index(ref, corr[:, 1], cKDTree(ref.points_f))
+                                               apply_transform(rigid_c, pts) - pts, rot)
+            if src.points_f_index is None or ref.points_f_index is None:
+                raise RuntimeError("CloudInputs built without points_f_index")
+            src_idx, ref_idx = src.points_f_index[src_f], ref.points_f_index[ref_f]
         eye = np.eye(3)
         # rigid_c maps source-centred points to target points minus c_src: undo both shifts
         transformation = make_transform(eye, c_src) @ rigid_c @ make_transform(eye, -c_src)

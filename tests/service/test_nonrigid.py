@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from service.pipeline.ddim import initial_noise
-from service.pipeline.nonrigid import NonRigidPipeline, interpolate_flow
+from service.pipeline.nonrigid import NonRigidPipeline, batched_kabsch, interpolate_flow, refine_anchors
 from tests.conftest import GOLDEN, GOLDEN_NONRIGID, make_client, poll_job
 from tests.service.test_api import is_problem, ply_bytes
 
@@ -39,6 +39,73 @@ def test_interpolate_flow_without_anchors_is_the_fallback():
     assert not ok.any() and np.array_equal(flow, pts * 2)
 
 
+def _rotation(rng, n):
+    q = rng.normal(size=(n, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    w, x, y, z = q.T
+    return np.stack([np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], 1),
+                     np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], 1),
+                     np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], 1)], 1)
+
+
+def test_batched_kabsch_recovers_each_motion_and_ignores_zero_weights(rng):
+    rot, t = _rotation(rng, 5), rng.normal(size=(5, 3))
+    p = rng.normal(size=(5, 12, 3))
+    q = np.einsum("nij,nkj->nki", rot, p) + t[:, None]
+    w = np.ones((5, 12))
+    q[:, 0] += 10.0                                                  # an outlier per set, weighted out
+    w[:, 0] = 0.0
+    r2, t2 = batched_kabsch(p, q, w)
+    np.testing.assert_allclose(r2, rot, atol=1e-9)
+    np.testing.assert_allclose(t2, t, atol=1e-9)
+    assert np.allclose(np.linalg.det(r2), 1.0)
+
+
+def _bent_sheet(rng, n=300):
+    """Anchors on a 1 m sheet bent about the y axis: source p, true target positions (smooth, locally rigid)."""
+    p = np.stack([rng.uniform(-0.5, 0.5, n), rng.uniform(-0.5, 0.5, n), np.zeros(n)], 1)
+    ang = 0.6 * p[:, 0]                                              # bend: x -> arc of radius 1/0.6
+    true = np.stack([np.sin(ang) / 0.6, p[:, 1], (1 - np.cos(ang)) / 0.6], 1) + [0.3, -0.1, 0.2]
+    return p, true
+
+
+def test_refine_anchors_averages_grid_error_and_drops_a_jump(rng):
+    """Targets off by up to 2.5 cm along the surface (a 5 cm superpoint grid): the refined ones are much closer;
+    a match that jumps 40 cm away is dropped and does not pull its neighbours."""
+    p, true = _bent_sheet(rng)
+    q = true + np.concatenate([rng.uniform(-0.025, 0.025, (len(p), 2)), np.zeros((len(p), 1))], 1)
+    q[7] += [0.4, 0.0, 0.0]
+    refined, keep, rot, t = refine_anchors(p, q, np.ones(len(p)))
+    assert not keep[7] and keep.sum() >= len(p) - 3
+    raw = np.linalg.norm(np.delete(q - true, 7, 0), axis=1)
+    err = np.linalg.norm(np.delete(refined - true, 7, 0), axis=1)
+    assert np.median(err) < 0.4 * np.median(raw), (np.median(err), np.median(raw))
+    assert err.max() < 0.03
+    np.testing.assert_allclose(refined, np.einsum("nij,nj->ni", rot, p) + t)
+
+
+def test_refine_anchors_few_anchors_pass_through():
+    p = np.zeros((3, 3)) + [[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0]]
+    q, keep, rot, t = refine_anchors(p, p + 0.05, np.ones(3))
+    assert keep.all() and np.allclose(q, p + 0.05) and np.allclose(rot, np.eye(3))
+    assert np.allclose(np.einsum("nij,nj->ni", rot, p) + t, q)
+
+
+def test_interpolate_flow_with_local_rotations_follows_a_rotation(rng):
+    """A rigid rotation about a far axis: anchors carrying their rotation reproduce it between anchors; blending
+    translations alone cannot (the field is not constant)."""
+    rot = _rotation(np.random.default_rng(5), 1)[0]
+    anchors = rng.uniform(-1, 1, (60, 3))
+    field = lambda x: x @ rot.T - x  # noqa: E731
+    pts = rng.uniform(-0.9, 0.9, (500, 3))
+    zero = np.zeros_like(pts)
+    plain, ok = interpolate_flow(pts, anchors, field(anchors), 3, 5.0, zero)
+    rigid, ok2 = interpolate_flow(pts, anchors, field(anchors), 3, 5.0, zero, np.repeat(rot[None], 60, 0))
+    assert ok.all() and ok2.all()
+    np.testing.assert_allclose(rigid, field(pts), atol=1e-9)
+    assert np.abs(plain - field(pts)).max() > 0.05
+
+
 def test_deformable_noise_is_standard_normal_and_rigid_is_bounded():
     g = initial_noise("deformable", np.random.default_rng(0), (300, 300), 1.5)
     assert abs(g.mean()) < 0.02 and abs(g.std() - 1) < 0.02 and g.dtype == np.float32
@@ -57,8 +124,10 @@ def pair():
     return p.src, p.ref
 
 
-def test_golden_pipeline_flow_covers_every_source_point(pair):
+@pytest.mark.parametrize("refine", [False, True])
+def test_golden_pipeline_flow_covers_every_source_point(pair, refine):
     pipe = NonRigidPipeline.load(GOLDEN_NONRIGID, threads=1)
+    pipe.flow_cfg["refine"] = refine
     src, ref = pair
     r = pipe.register(src, ref, num_steps=2, match_threshold=0.0)
     assert r.flow.shape == src.shape and np.isfinite(r.flow).all()
