@@ -212,12 +212,13 @@ def _rigid_dir(model_dir: Path, notes: list[str]) -> Path:
         return tmp
 
 
-def make_client(model_dir: Path, i2c_dir: Path | None, threads: int) -> Any:
+def make_client(model_dir: Path, i2c_dir: Path | None, threads: int, nonrigid_dir: Path | None = None) -> Any:
     from fastapi.testclient import TestClient
 
     from service.main import create_app
     from service.settings import Settings
-    settings = Settings(model_dir=model_dir, i2c_model_dir=i2c_dir or Path("none"), nonrigid_model_dir=Path("none"),
+    settings = Settings(model_dir=model_dir, i2c_model_dir=i2c_dir or Path("none"),
+                        nonrigid_model_dir=nonrigid_dir or Path("none"),
                         ort_threads=threads, log_level="warning", request_timeout_s=600, max_upload_mb=500)
     return TestClient(create_app(settings), raise_server_exceptions=True)
 

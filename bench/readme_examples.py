@@ -1,10 +1,12 @@
 """Print the README's example responses: real answers of the committed models, in the README's cut-down layout.
 
-    python bench/readme_examples.py            # all three; paste each block under its README heading
+    python bench/readme_examples.py            # all four; paste each block under its README heading
 
 * rigid: the curl example of "Example" (real 3DMatch pair cloud_bin_1 -> cloud_bin_0, as uploaded);
 * image_to_cloud: the RGB-D example of "Image-to-cloud mode" (real 7-Scenes frame 250 with its depth);
-* reasons: the `trust_reasons` of two different synthetic rooms (Trust; pinned in tests/service/test_trust.py).
+* reasons: the `trust_reasons` of two different synthetic rooms (Trust; pinned in tests/service/test_trust.py);
+* nonrigid: the example of "Non-rigid mode" (the first held-out 4DMatch-like pair of bench/nonrigid.py), with the
+  flow's end-point error against the ground truth.
 
 Each is a POST /register through the FastAPI app in process (what `make serve` runs), with the pose error
 against the ground truth where there is one. The real data is read from ../shared/data/real (never copied).
@@ -24,10 +26,10 @@ sys.path.insert(0, str(ROOT))
 
 from bench.image_to_cloud import _ply, make_client  # noqa: E402
 from service.pipeline.pose import rotation_error_deg  # noqa: E402
+from service.settings import DEFAULT_I2C_MODEL_DIR, DEFAULT_MODEL_DIR, DEFAULT_NONRIGID_MODEL_DIR  # noqa: E402
 
 REAL = ROOT.parent / "shared" / "data" / "real"
-MODEL = ROOT / "artifacts" / "diffreg-pc2pc-0.2.0"
-I2C = ROOT / "artifacts" / "diffreg-i2c-0.1.0"
+MODEL, NONRIGID, I2C = DEFAULT_MODEL_DIR, DEFAULT_NONRIGID_MODEL_DIR, DEFAULT_I2C_MODEL_DIR   # what `make serve` loads
 
 
 def layout(body: dict[str, Any], rows: int = 3) -> str:
@@ -51,6 +53,9 @@ def layout(body: dict[str, Any], rows: int = 3) -> str:
         elif isinstance(v, list) and len(v) > rows and all(isinstance(r, list) for r in v):
             shown = ", ".join(json.dumps(r) for r in v[:rows])
             out.append(f' "{k}": [{shown}, ... {len(v) - rows} more rows]{end}')
+        elif isinstance(v, list) and len(v) > 2 * rows:
+            shown = ", ".join(json.dumps(r) for r in v[:2 * rows])
+            out.append(f' "{k}": [{shown}, ... {len(v) - 2 * rows} more]{end}')
         else:
             out.append(f' "{k}": {json.dumps(v)}{end}')
     out.append("}")
@@ -98,14 +103,26 @@ def reasons(client: Any) -> None:
     print("[" + ",\n ".join(json.dumps(x) for x in body["trust_reasons"]) + "]")
 
 
+def nonrigid(client: Any) -> None:
+    from bench.nonrigid import test_pairs
+    p = test_pairs(0.45, 1.01, 1)[0]
+    r = client.post("/register", files={"source": ("deform_src.ply", _ply(p.src)),
+                                        "target": ("deform_ref.ply", _ply(p.ref))}, data={"mode": "nonrigid"})
+    body = r.json()
+    err = np.linalg.norm(p.src + np.asarray(body["flow"]) - p.src_warped, axis=1)
+    print(f"\n## nonrigid (HTTP {r.status_code}; {p.kind}, overlap {p.overlap:.2f}, {len(p.src)} source points; "
+          f"flow end-point error mean {err.mean() * 100:.1f} cm, median {np.median(err) * 100:.1f} cm)\n")
+    print(layout(body))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("which", nargs="*", default=["rigid", "image_to_cloud", "reasons"])
+    ap.add_argument("which", nargs="*", default=["rigid", "image_to_cloud", "reasons", "nonrigid"])
     args = ap.parse_args()
-    with make_client(MODEL, I2C, args.threads) as client:                 # the lifespan loads the models
+    with make_client(MODEL, I2C, args.threads, NONRIGID) as client:       # the lifespan loads the models
         for w in args.which:
-            {"rigid": rigid, "image_to_cloud": image_to_cloud, "reasons": reasons}[w](client)
+            {"rigid": rigid, "image_to_cloud": image_to_cloud, "reasons": reasons, "nonrigid": nonrigid}[w](client)
 
 
 if __name__ == "__main__":
