@@ -222,6 +222,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--out", type=Path, default=ROOT / "models" / "checkpoints", help="final checkpoint folder")
     ap.add_argument("--overwrite", action="store_true", help="replace an existing final checkpoint in --out")
     ap.add_argument("--tiny", action="store_true", help="tiny config (smoke tests)")
+    ap.add_argument("--version", default=None, help="model version written to the checkpoint (default: the config's)")
     args = ap.parse_args(argv)
 
     world = int(os.environ.get("WORLD_SIZE", "1"))
@@ -239,6 +240,8 @@ def main(argv: list[str] | None = None) -> None:
                                       matching=nonrigid_config().matching)
     else:
         cfg = nonrigid_config() if args.variant == "nonrigid" else DiffRegConfig()
+    if args.version:
+        cfg = dataclasses.replace(cfg, version=args.version)
     run_dir = ROOT / "runs" / (args.name or args.variant)
     final = final_checkpoint(args.out, cfg, args.overwrite)
 

@@ -20,13 +20,13 @@ def test_tiny_training_runs_and_resumes(tmp_path: Path) -> None:
     # the final checkpoint exists now: a second run refuses before any training unless told to replace it
     again = subprocess.run(base + ["--steps", "10", "--resume"], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert again.returncode != 0 and "--overwrite" in again.stderr
-    subprocess.run(base + ["--steps", "10", "--resume", "--overwrite"], cwd=ROOT, check=True, capture_output=True,
-                   timeout=600)
+    subprocess.run(base + ["--steps", "10", "--resume", "--overwrite", "--version", "0.0.1"], cwd=ROOT, check=True,
+                   capture_output=True, timeout=600)
     try:
         import torch
-        ck = torch.load(tmp_path / "out" / "diffreg-pc2pc-tiny-0.0.0.pt", weights_only=False)
+        ck = torch.load(tmp_path / "out" / "diffreg-pc2pc-tiny-0.0.1.pt", weights_only=False)   # named by --version
         assert ck["step"] == 10 and "optimizer" not in ck
-        assert ck["config"]["model_name"] == "diffreg-pc2pc-tiny"
+        assert ck["config"]["model_name"] == "diffreg-pc2pc-tiny" and ck["config"]["version"] == "0.0.1"
         lines = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
         assert any("val" in x for x in lines)                                # validation ran at the last step
     finally:
