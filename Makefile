@@ -45,9 +45,10 @@ train-nonrigid: install-dev       ## mode=nonrigid: generate 600 deforming seque
 	$(BIN)/python -m models.train --variant nonrigid --init $(CKPT) --steps 5000 --scenes 600 --lr 6e-4 \
 	  --warmup 200 --val-every 1000 --val-steps 1 --rollout 0.5 --overwrite
 
-export-nonrigid: install-dev      ## non-rigid checkpoint -> artifacts/diffreg-nonrigid-0.1.0 (S=1, tuned threshold)
+export-nonrigid: install-dev      ## non-rigid checkpoint 0.1.0 -> artifacts/diffreg-nonrigid-0.1.1 (S=1, tuned threshold, anchor refinement)
 	$(BIN)/python export/export_onnx.py --checkpoint models/checkpoints/diffreg-nonrigid-0.1.0.pt \
-	  --out artifacts/diffreg-nonrigid-0.1.0 --set diffusion.num_inference_steps=1 --set flow.match_threshold=0.05
+	  --out artifacts/diffreg-nonrigid-0.1.1 --set diffusion.num_inference_steps=1 --set flow.match_threshold=0.05 \
+	  --set flow.refine=true --set version=0.1.1
 
 train-i2c: install-dev            ## mode=image_to_cloud RGB-only model: 3,000 rendered RGB-D samples, train from scratch
 	$(BIN)/python -m models.train_i2c --threads 1 --steps 6000 --samples 3000 --nce-weight 1.0 --aux-weight 1.0 \

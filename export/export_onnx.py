@@ -176,19 +176,29 @@ def export(model: DiffReg, cfg: DiffRegConfig, out: Path, source: str) -> dict[s
 
 
 def apply_overrides(cfg: Any, items: list[str]) -> Any:
-    """``pose.key=value``, ``flow.key=value`` and ``diffusion.num_inference_steps=S`` overrides: values the
-    service reads, never baked into the graphs (the default DDIM schedule is written to the manifest from S).
-    Works for every variant's config class (it is rebuilt with ``type(cfg).from_dict``)."""
+    """``pose.key=value``, ``flow.key=value``, ``diffusion.num_inference_steps=S`` and ``version=X.Y.Z``
+    overrides: values the service reads, never baked into the graphs (the default DDIM schedule is written to the
+    manifest from S; a new version names an export whose service-side parameters differ from an earlier export of
+    the same checkpoint). Works for every variant's config class (it is rebuilt with ``type(cfg).from_dict``)."""
     d = cfg.to_dict()
     for item in items:
         key, _, value = item.partition("=")
+        if key == "version" and value:
+            d["version"] = value
+            continue
         section, _, name = key.partition(".")
         ok = (section in ("pose", "flow") and name in d.get(section, {})) or \
             (section, name) == ("diffusion", "num_inference_steps")
         if not ok:
-            raise SystemExit(f"--set {item!r}: only diffusion.num_inference_steps, pose.<key> with key in "
+            raise SystemExit(f"--set {item!r}: only version, diffusion.num_inference_steps, pose.<key> with key in "
                              f"{sorted(d['pose'])} or flow.<key> with key in {sorted(d.get('flow', {}))}")
-        d[section][name] = type(d[section][name])(value)
+        old = d[section][name]
+        if isinstance(old, bool):                  # bool("false") is True: spell booleans out
+            if value.lower() not in ("true", "false", "1", "0"):
+                raise SystemExit(f"--set {item!r}: {key} is true or false")
+            d[section][name] = value.lower() in ("true", "1")
+        else:
+            d[section][name] = type(old)(value)
     return type(cfg).from_dict(d)
 
 

@@ -12,7 +12,7 @@ GOLDEN = ROOT / "tests" / "golden" / "tiny"
 GOLDEN_NONRIGID = ROOT / "tests" / "golden" / "tiny-nonrigid"
 REAL = (ROOT.parent / "shared" / "data" / "real").resolve()
 TRAINED = ROOT / "artifacts" / "diffreg-pc2pc-0.2.0"
-TRAINED_NONRIGID = ROOT / "artifacts" / "diffreg-nonrigid-0.1.0"
+TRAINED_NONRIGID = ROOT / "artifacts" / "diffreg-nonrigid-0.1.1"
 
 
 @pytest.fixture
