@@ -44,10 +44,15 @@ def main() -> None:
         for thr in args.thresholds:
             row: dict = {"consistency": consistency, "refine": refine, "match_threshold": thr}
             for split, ps in pairs.items():
-                ms = [correspondence_metrics(p, (r := pipe.register(p.src, p.ref, num_steps=1, match_threshold=thr))
-                                             .correspondences[:, :2].astype(int), r.flow.astype(np.float64)) for p in ps]
+                ms = []
+                for p in ps:
+                    r = pipe.register(p.src, p.ref, num_steps=1, match_threshold=thr)
+                    c = r.correspondences[:, :2].astype(int)
+                    ms.append(correspondence_metrics(p, c, r.flow.astype(np.float64)))
+                    err = np.linalg.norm(p.src_warped[c[:, 0]] - p.ref[c[:, 1]], axis=1)
+                    ms[-1]["ir_8cm"] = float(np.mean(err < 0.08)) if len(c) else 0.0   # near misses: IR at 8 cm
                 row[split] = {m: round(float(np.mean([x[m] for x in ms])), 4)
-                              for m in ("ir", "nfmr", "acc_s", "acc_r", "num_correspondences")}
+                              for m in ("ir", "ir_8cm", "nfmr", "acc_s", "acc_r", "num_correspondences")}
             rows.append(row)
             print(json.dumps(row), flush=True)
     best = max(rows, key=lambda r: r["4dmatch"]["nfmr"] + r["4dlomatch"]["nfmr"] + r["4dmatch"]["ir"])

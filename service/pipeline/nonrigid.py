@@ -105,9 +105,9 @@ def refine_anchors(p: F64, q: F64, conf: F64, neighbours: int = 32, sigma: float
     refined q (K, 3), keep (K,) bool, and each anchor's local motion R (K, 3, 3), t (K, 3).
 
     A superpoint correspondence is only as precise as the 5 cm superpoint grid: a right match lands up to half a
-    spacing from the true position (on 4DMatch-like training-range pairs 45 % of the matches lie within 4 cm,
-    66 % within 8 cm). A smooth deformation is locally rigid, so each anchor's own motion is fitted, by weighted
-    Kabsch, to its ``neighbours`` nearest anchors (Gaussian weight of width ``sigma`` in the source, times the
+    spacing from the true position (on 4DMatch-like training-range pairs, after the consistency filter, 30 % of
+    the matches lie within 4 cm and 46 % within 8 cm: bench/nonrigid_tuning.py). A smooth deformation is locally
+    rigid, so each anchor's own motion is fitted, by weighted Kabsch, to its ``neighbours`` nearest anchors (Gaussian weight of width ``sigma`` in the source, times the
     plan confidence), and refitted ``rounds`` times without the neighbours the fit misses by more than ``cut``;
     the anchor's target becomes R p + t, which averages the grid error of many matches. An anchor that its own
     local motion misses by more than ``cut`` disagrees with its neighbourhood and is dropped. (GeoTransformer
