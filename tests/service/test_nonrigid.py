@@ -139,6 +139,17 @@ def test_golden_pipeline_flow_covers_every_source_point(pair, refine):
     assert np.array_equal(again.flow, r.flow)                          # same seed, same answer
 
 
+def test_golden_pipeline_without_any_correspondence_falls_back_everywhere(pair):
+    """A threshold no plan entry reaches: no anchors to refine, the flow is the (identity-rotation) fallback
+    everywhere, finite, and every point is reported unsupported."""
+    pipe = NonRigidPipeline.load(GOLDEN_NONRIGID, threads=1)
+    pipe.flow_cfg["refine"] = True
+    src, ref = pair
+    r = pipe.register(src, ref, num_steps=1, match_threshold=0.99)
+    assert r.correspondences.shape == (0, 3) and r.rigid_inlier_ratio == 0.0
+    assert r.flow.shape == src.shape and np.isfinite(r.flow).all() and not r.flow_support.any()
+
+
 def test_rigid_manifest_is_refused_as_nonrigid():
     from service.errors import ModelContractError
     with pytest.raises(ModelContractError, match="nonrigid"):
