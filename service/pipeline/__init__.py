@@ -145,11 +145,16 @@ def _fine_index(ci: CloudInputs, sp_idx: NDArray[np.float64], tree: cKDTree) -> 
     return np.asarray(tree.query(ci.points_c[sp_idx.astype(np.int64)])[1], dtype=np.int64)
 
 
-def _input_index(ci: CloudInputs, sp_idx: NDArray[np.float64], tree: cKDTree) -> NDArray[np.int64]:
-    """Superpoint indices -> index of an uploaded point in the fine voxel nearest to each superpoint."""
+def _uploaded_index(ci: CloudInputs, fine_idx: NDArray[np.int64]) -> NDArray[np.int64]:
+    """Fine voxel point indices -> index of an uploaded point inside each of those voxels."""
     if ci.points_f_index is None:
         raise RuntimeError("CloudInputs built without points_f_index")
-    return ci.points_f_index[_fine_index(ci, sp_idx, tree)]
+    return ci.points_f_index[np.asarray(fine_idx, dtype=np.int64)]
+
+
+def _input_index(ci: CloudInputs, sp_idx: NDArray[np.float64], tree: cKDTree) -> NDArray[np.int64]:
+    """Superpoint indices -> index of an uploaded point in the fine voxel nearest to each superpoint."""
+    return _uploaded_index(ci, _fine_index(ci, sp_idx, tree))
 
 
 def prepare_checked(points: NDArray[np.float64], pre: dict[str, Any], field_name: str) -> CloudInputs:

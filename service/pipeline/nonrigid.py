@@ -18,10 +18,11 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from service.pipeline import Progress, _fine_index, _Timer, backbone_feed, prepare_checked
+from service.pipeline import Progress, _fine_index, _Timer, _uploaded_index, backbone_feed, prepare_checked
 from service.pipeline.ddim import DdimSchedule
 from service.pipeline.manifest import ModelManifest
-from service.pipeline.pose import apply_transform, extract_correspondences, make_transform, ransac_rigid
+from service.pipeline.pose import (apply_transform, batched_kabsch, extract_correspondences, make_transform,
+                                   ransac_rigid)
 from service.pipeline.preprocess import CloudInputs
 from service.pipeline.sampler import sample
 
@@ -84,21 +85,6 @@ def consistent(p: F64, q: F64, k: int = 8, radius: float = 0.25, tol: float = 0.
     return keep
 
 
-def batched_kabsch(p: F64, q: F64, w: F64) -> tuple[F64, F64]:
-    """Weighted rigid fits of many small point sets at once: (K, k, 3), (K, k, 3), (K, k) -> R (K, 3, 3), t (K, 3)
-    minimising sum_j w_j |R p_j + t - q_j|^2 for each of the K sets (reflection-corrected Kabsch)."""
-    ws = w.sum(1, keepdims=True) + 1e-12
-    mp = np.einsum("nk,nkd->nd", w, p) / ws
-    mq = np.einsum("nk,nkd->nd", w, q) / ws
-    h = np.einsum("nk,nki,nkj->nij", w, p - mp[:, None], q - mq[:, None])
-    u, _, vt = np.linalg.svd(h)
-    v, ut = np.swapaxes(vt, 1, 2), np.swapaxes(u, 1, 2)
-    d = np.sign(np.linalg.det(v @ ut))
-    d[d == 0] = 1.0
-    rot = v @ (np.eye(3) * np.stack([np.ones_like(d), np.ones_like(d), d], 1)[:, None, :]) @ ut
-    return rot, mq - np.einsum("nij,nj->ni", rot, mp)
-
-
 def refine_anchors(p: F64, q: F64, conf: F64, neighbours: int = 32, sigma: float = 0.12, cut: float = 0.08,
                    rounds: int = 4) -> tuple[F64, NDArray[np.bool_], F64, F64]:
     """Sub-superpoint anchor positions from the local motion around each anchor: (K, 3), (K, 3), (K,) ->
@@ -107,16 +93,16 @@ def refine_anchors(p: F64, q: F64, conf: F64, neighbours: int = 32, sigma: float
     A superpoint correspondence is only as precise as the 5 cm superpoint grid: a right match lands up to half a
     spacing from the true position (on 4DMatch-like training-range pairs, after the consistency filter, 30 % of
     the matches lie within 4 cm and 46 % within 8 cm: bench/nonrigid_tuning.py). A smooth deformation is locally
-    rigid, so each anchor's own motion is fitted, by weighted Kabsch, to its ``neighbours`` nearest anchors (Gaussian weight of width ``sigma`` in the source, times the
-    plan confidence), and refitted ``rounds`` times without the neighbours the fit misses by more than ``cut``;
+    rigid, so each anchor's own motion is fitted, by weighted Kabsch, to its ``neighbours`` nearest anchors
+    (Gaussian weight of width ``sigma`` in the source, times the plan confidence), and refitted ``rounds`` times
+    without the neighbours the fit misses by more than ``cut``;
     the anchor's target becomes R p + t, which averages the grid error of many matches. An anchor that its own
     local motion misses by more than ``cut`` disagrees with its neighbourhood and is dropped. (GeoTransformer
     and Lepard refine with learned point-level matching inside matched patches; our backbone has no point-level
     features, so this geometric step stands in for it.)"""
     n = len(p)
-    keep = np.ones(n, dtype=bool)
     if n < 4:
-        return q.copy(), keep, np.tile(np.eye(3), (n, 1, 1)), q - p
+        return q.copy(), np.ones(n, dtype=bool), np.tile(np.eye(3), (n, 1, 1)), q - p
     k = min(neighbours, n)
     d, nn = cKDTree(p).query(p, k=k)
     prior = np.exp(-d ** 2 / (2 * sigma ** 2)) * np.maximum(conf[nn], 1e-6)
@@ -204,8 +190,9 @@ class NonRigidPipeline:
             if self.flow_cfg["refine"]:
                 fc = self.flow_cfg
                 p = src.points_f[src_f].astype(np.float64)        # the source point the answer reports
-                q, ok, rot, _ = refine_anchors(p, q, corr[:, 2], int(fc["refine_neighbours"]), float(fc["refine_sigma"]),
-                                       float(fc["refine_cut"]), int(fc["refine_rounds"]))
+                q, ok, rot, _ = refine_anchors(p, q, corr[:, 2], int(fc["refine_neighbours"]),
+                                               float(fc["refine_sigma"]), float(fc["refine_cut"]),
+                                               int(fc["refine_rounds"]))
                 corr, p, q, src_f, rot = corr[ok], p[ok], q[ok], src_f[ok], rot[ok]
                 ref_f = ref_tree.query(q - (c_ref - c_src))[1]   # the target point nearest the refined anchor
             else:
@@ -220,9 +207,7 @@ class NonRigidPipeline:
             flow, supported = interpolate_flow(pts, p, q - p, int(self.flow_cfg["knn"]),
                                                float(self.flow_cfg["max_anchor_distance"]),
                                                apply_transform(rigid_c, pts) - pts, rot)
-            if src.points_f_index is None or ref.points_f_index is None:
-                raise RuntimeError("CloudInputs built without points_f_index")
-            src_idx, ref_idx = src.points_f_index[src_f], ref.points_f_index[ref_f]
+            src_idx, ref_idx = _uploaded_index(src, src_f), _uploaded_index(ref, ref_f)
         eye = np.eye(3)
         # rigid_c maps source-centred points to target points minus c_src: undo both shifts
         transformation = make_transform(eye, c_src) @ rigid_c @ make_transform(eye, -c_src)

@@ -95,9 +95,9 @@ def constrained_procrustes(src: F64, ref: F64, w: F64 | None = None, dof: str = 
 
 
 def _batched_constrained(src: F64, ref: F64, dof: str, gravity: F64 | None) -> tuple[F64, F64]:
-    """As _batched_kabsch for dof "4" / "3": (H, 3, 3) samples -> R (H, 3, 3), t (H, 3)."""
+    """As batched_kabsch for dof "4" / "3": (H, 3, 3) samples -> R (H, 3, 3), t (H, 3)."""
     if dof == "6":
-        return _batched_kabsch(src, ref)
+        return batched_kabsch(src, ref)
     mu_s, mu_r = src.mean(1, keepdims=True), ref.mean(1, keepdims=True)
     h = len(src)
     if dof == "3":
@@ -113,10 +113,17 @@ def _batched_constrained(src: F64, ref: F64, dof: str, gravity: F64 | None) -> t
     return r, mu_r[:, 0] - np.einsum("hij,hj->hi", r, mu_s[:, 0])
 
 
-def _batched_kabsch(src: F64, ref: F64) -> tuple[F64, F64]:
-    """Unweighted Kabsch for a batch of minimal samples: (H, 3, 3) src, ref -> R (H, 3, 3), t (H, 3)."""
-    mu_s, mu_r = src.mean(1, keepdims=True), ref.mean(1, keepdims=True)
-    h = np.einsum("hki,hkj->hij", src - mu_s, ref - mu_r)
+def batched_kabsch(src: F64, ref: F64, w: F64 | None = None) -> tuple[F64, F64]:
+    """Kabsch (reflection-corrected) for a batch of point sets: (H, k, 3) src, ref [, (H, k) weights] ->
+    R (H, 3, 3), t (H, 3) minimising sum_j w_j |R src_j + t - ref_j|^2 per set (RANSAC's minimal samples:
+    unweighted; the non-rigid anchors' local motions: weighted)."""
+    if w is None:
+        mu_s, mu_r = src.mean(1, keepdims=True), ref.mean(1, keepdims=True)
+        h = np.einsum("hki,hkj->hij", src - mu_s, ref - mu_r)
+    else:
+        ws = w.sum(1)[:, None, None] + 1e-12
+        mu_s, mu_r = np.einsum("hk,hkd->hd", w, src)[:, None] / ws, np.einsum("hk,hkd->hd", w, ref)[:, None] / ws
+        h = np.einsum("hk,hki,hkj->hij", w, src - mu_s, ref - mu_r)
     u, _, vt = np.linalg.svd(h)
     v = np.transpose(vt, (0, 2, 1))
     d = np.sign(np.linalg.det(v @ np.transpose(u, (0, 2, 1))))

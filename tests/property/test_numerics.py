@@ -18,7 +18,7 @@ from hypothesis.extra import numpy as hnp
 from models.schedule import alpha_bar_schedule
 from models.schedule import inference_timesteps as train_timesteps
 from service.pipeline.ddim import DdimSchedule, ddim_step, inference_timesteps, rigid_noise
-from service.pipeline.pose import _batched_kabsch, weighted_procrustes
+from service.pipeline.pose import batched_kabsch, weighted_procrustes
 from tests.conftest import GOLDEN
 
 SCALE = max(1, int(os.environ.get("DIFFREG_PROPERTY_SCALE", "1")))
@@ -97,11 +97,11 @@ def test_weighted_procrustes_always_gives_a_rotation(src, data):
 
 @bounded(200)
 @given(h=st.integers(1, 8), data=st.data())
-def test_batched_kabsch_always_gives_rotations(h, data):
+def testbatched_kabsch_always_gives_rotations(h, data):
     src = np.stack([data.draw(clouds(min_k=3, max_k=3)) for _ in range(h)])
     ref = np.stack([data.draw(st.one_of(clouds(min_k=3, max_k=3), st.just(s[::-1].copy()), st.just(-s)))
                     for s in src])
-    r, t = _batched_kabsch(src, ref)
+    r, t = batched_kabsch(src, ref)
     assert r.shape == (h, 3, 3) and t.shape == (h, 3) and np.isfinite(t).all()
     assert_rotation(r)
 
@@ -127,7 +127,7 @@ def test_procrustes_recovers_a_rigid_motion_exactly(src, q, t, use_w, data):
     idx = data.draw(st.lists(st.integers(0, len(src) - 1), min_size=3, max_size=3, unique=True))
     sample = src[idx]
     assume(_well_conditioned(sample))
-    rb, tb = _batched_kabsch(sample[None], ref[idx][None])
+    rb, tb = batched_kabsch(sample[None], ref[idx][None])
     np.testing.assert_allclose(rb[0], r, atol=1e-6)
     np.testing.assert_allclose(tb[0], t, atol=1e-5 * (1 + np.abs(src).max()))
 

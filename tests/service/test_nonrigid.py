@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from service.pipeline.ddim import initial_noise
-from service.pipeline.nonrigid import NonRigidPipeline, batched_kabsch, interpolate_flow, refine_anchors
+from service.pipeline.nonrigid import NonRigidPipeline, interpolate_flow, refine_anchors
+from service.pipeline.pose import batched_kabsch
 from tests.conftest import GOLDEN, GOLDEN_NONRIGID, make_client, poll_job
 from tests.service.test_api import is_problem, ply_bytes
 
