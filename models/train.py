@@ -217,6 +217,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--warmup", type=int, default=300, help="linear LR warm-up steps")
     ap.add_argument("--rollout", type=float, default=0.0,
                     help="probability of noising the model's own single-pass plan instead of E_0 (see TrainStep)")
+    ap.add_argument("--bin-weights", type=float, nargs=3, default=None, metavar=("W_10_30", "W_30_60", "W_60_100"),
+                    help="rigid: how often pairs of 10-30 / 30-60 / 60-100 %% overlap are drawn (default: equally)")
     ap.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: cores / world size)")
     ap.add_argument("--cache", type=Path, default=ROOT / "cache")
     ap.add_argument("--out", type=Path, default=ROOT / "models" / "checkpoints", help="final checkpoint folder")
@@ -268,7 +270,8 @@ def main(argv: list[str] | None = None) -> None:
             build_cache(VAL_SEEDS, cfg.preprocess, args.cache / "val", workers=2, desc="validation scenes")
         if world > 1:
             dist.barrier()
-        train = PairSampler([args.cache / "train" / f"scene_{s}.npz" for s in train_seeds], cfg.preprocess.match_radius)
+        train = PairSampler([args.cache / "train" / f"scene_{s}.npz" for s in train_seeds], cfg.preprocess.match_radius,
+                            bin_weights=tuple(args.bin_weights) if args.bin_weights else None)
         if rank == 0:
             val = PairSampler([args.cache / "val" / f"scene_{s}.npz" for s in VAL_SEEDS], cfg.preprocess.match_radius)
             val_pairs = val.fixed_pairs(12, 0.1, 0.3) + val.fixed_pairs(12, 0.3, 1.01)

@@ -123,8 +123,12 @@ class PairSampler:
     """Draws pairs from cached scenes, stratified by overlap bin, each in fresh random frames."""
 
     def __init__(self, files: list[Path], match_radius: float,
-                 bins: tuple[tuple[float, float], ...] = ((0.1, 0.3), (0.3, 0.6), (0.6, 1.01))) -> None:
-        self.files, self.match_radius, self.bins = files, match_radius, bins
+                 bins: tuple[tuple[float, float], ...] = ((0.1, 0.3), (0.3, 0.6), (0.6, 1.01)),
+                 bin_weights: tuple[float, ...] | None = None) -> None:
+        """``bin_weights``: how often each overlap bin is drawn (normalised over the non-empty bins; default equal)."""
+        if bin_weights is not None and (len(bin_weights) != len(bins) or min(bin_weights) < 0 or sum(bin_weights) <= 0):
+            raise ValueError(f"bin_weights {bin_weights} must be {len(bins)} non-negative numbers, not all 0")
+        self.files, self.match_radius, self.bins, self.bin_weights = files, match_radius, bins, bin_weights
         self._cache: dict[int, Any] = {}
         self.index: list[list[tuple[int, int, int, float]]] = [[] for _ in bins]
         for f_i, f in enumerate(files):
@@ -157,8 +161,15 @@ class PairSampler:
         return TrainPair(src, ref, transform, matches, ov)
 
     def sample(self, rng: np.random.Generator) -> TrainPair:
-        nonempty = [b for b in self.index if b]
-        b = nonempty[int(rng.integers(len(nonempty)))]
+        if self.bin_weights is None:           # equal weights, the draw every committed model was trained with
+            nonempty = [b for b in self.index if b]
+            b = nonempty[int(rng.integers(len(nonempty)))]
+        else:
+            chosen = [(b, w) for b, w in zip(self.index, self.bin_weights) if b and w > 0]
+            if not chosen:
+                raise ValueError(f"no training pairs in the bins weighted {self.bin_weights}")
+            p = np.array([w for _, w in chosen], float)
+            b = chosen[int(rng.choice(len(chosen), p=p / p.sum()))][0]
         return self.get(*b[int(rng.integers(len(b)))], rng=rng)
 
     def fixed_pairs(self, count: int, lo: float, hi: float, seed: int = 0) -> list[TrainPair]:

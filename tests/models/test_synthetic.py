@@ -185,3 +185,34 @@ def test_random_rotation() -> None:
     np.testing.assert_array_equal(random_rotation(np.random.default_rng(5)), random_rotation(np.random.default_rng(5)))
     # Uniform on SO(3): E[R] = 0.
     assert np.abs(Rs.mean(axis=0)).max() < 0.15
+
+
+def test_pair_sampler_bin_weights(tmp_path):
+    """--bin-weights: the overlap bins are drawn in the given proportions; zero-weight bins never; bad weights refused."""
+    import numpy as np
+    import pytest
+    from models.data.dataset import PairSampler
+
+    f = tmp_path / "scene_0.npz"
+    pairs = np.array([[0, 1, 0.2], [0, 2, 0.25], [1, 2, 0.5], [0, 3, 0.9]], np.float64)
+    np.savez(f, pairs=pairs)
+    picked: list[float] = []
+    s = PairSampler([f], 0.075, bin_weights=(3.0, 1.0, 0.0))
+    s.get = lambda f_i, i, j, ov, rng: picked.append(ov)        # type: ignore[method-assign]
+    rng = np.random.default_rng(0)
+    for _ in range(4000):
+        s.sample(rng)
+    low = np.mean([ov < 0.3 for ov in picked])
+    assert abs(low - 0.75) < 0.03 and max(picked) < 0.6                     # 3 : 1 : 0
+    eq = PairSampler([f], 0.075)
+    eq.get = lambda f_i, i, j, ov, rng: picked.append(ov)       # type: ignore[method-assign]
+    picked.clear()
+    for _ in range(3000):
+        eq.sample(rng)
+    assert abs(np.mean([ov >= 0.6 for ov in picked]) - 1 / 3) < 0.04        # default: bins equally often
+    for bad in [(1.0, 1.0), (-1.0, 1.0, 1.0), (0.0, 0.0, 0.0)]:
+        with pytest.raises(ValueError):
+            PairSampler([f], 0.075, bin_weights=bad)
+    with pytest.raises(ValueError, match="no training pairs"):
+        only_empty = PairSampler([f], 0.075, bins=((0.1, 0.3), (0.95, 1.0)), bin_weights=(0.0, 1.0))
+        only_empty.sample(rng)
