@@ -128,7 +128,7 @@ class PairSampler:
         """``bin_weights``: how often each overlap bin is drawn (normalised over the non-empty bins; default equal)."""
         if bin_weights is not None and (len(bin_weights) != len(bins) or min(bin_weights) < 0 or sum(bin_weights) <= 0):
             raise ValueError(f"bin_weights {bin_weights} must be {len(bins)} non-negative numbers, not all 0")
-        self.files, self.match_radius, self.bins, self.bin_weights = files, match_radius, bins, bin_weights
+        self.files, self.match_radius, self.bins = files, match_radius, bins
         self._cache: dict[int, Any] = {}
         self.index: list[list[tuple[int, int, int, float]]] = [[] for _ in bins]
         for f_i, f in enumerate(files):
@@ -137,6 +137,13 @@ class PairSampler:
                     for b, (lo, hi) in enumerate(bins):
                         if lo <= ov < hi:
                             self.index[b].append((f_i, int(i), int(j), float(ov)))
+        self._weighted: tuple[list[list[tuple[int, int, int, float]]], np.ndarray] | None = None
+        if bin_weights is not None:                # the bins drawn and their probabilities, fixed once
+            chosen = [(b, w) for b, w in zip(self.index, bin_weights) if b and w > 0]
+            if not chosen:
+                raise ValueError(f"no training pairs in the bins weighted {bin_weights}")
+            p = np.array([w for _, w in chosen], float)
+            self._weighted = ([b for b, _ in chosen], p / p.sum())
 
     def _scene(self, f_i: int) -> Any:
         if f_i not in self._cache:
@@ -161,15 +168,12 @@ class PairSampler:
         return TrainPair(src, ref, transform, matches, ov)
 
     def sample(self, rng: np.random.Generator) -> TrainPair:
-        if self.bin_weights is None:           # equal weights, the draw every committed model was trained with
+        if self._weighted is None:             # equal weights: the draw of every committed model but 0.5.0
             nonempty = [b for b in self.index if b]
             b = nonempty[int(rng.integers(len(nonempty)))]
         else:
-            chosen = [(b, w) for b, w in zip(self.index, self.bin_weights) if b and w > 0]
-            if not chosen:
-                raise ValueError(f"no training pairs in the bins weighted {self.bin_weights}")
-            p = np.array([w for _, w in chosen], float)
-            b = chosen[int(rng.choice(len(chosen), p=p / p.sum()))][0]
+            drawn, p = self._weighted
+            b = drawn[int(rng.choice(len(drawn), p=p))]
         return self.get(*b[int(rng.integers(len(b)))], rng=rng)
 
     def fixed_pairs(self, count: int, lo: float, hi: float, seed: int = 0) -> list[TrainPair]:

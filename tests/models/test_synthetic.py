@@ -189,8 +189,6 @@ def test_random_rotation() -> None:
 
 def test_pair_sampler_bin_weights(tmp_path):
     """--bin-weights: the overlap bins are drawn in the given proportions; zero-weight bins never; bad weights refused."""
-    import numpy as np
-    import pytest
     from models.data.dataset import PairSampler
 
     f = tmp_path / "scene_0.npz"

@@ -97,7 +97,7 @@ def test_weighted_procrustes_always_gives_a_rotation(src, data):
 
 @bounded(200)
 @given(h=st.integers(1, 8), data=st.data())
-def testbatched_kabsch_always_gives_rotations(h, data):
+def test_batched_kabsch_always_gives_rotations(h, data):
     src = np.stack([data.draw(clouds(min_k=3, max_k=3)) for _ in range(h)])
     ref = np.stack([data.draw(st.one_of(clouds(min_k=3, max_k=3), st.just(s[::-1].copy()), st.just(-s)))
                     for s in src])
