@@ -7,7 +7,7 @@ PORT    ?= 8000
 MODEL   ?= artifacts/diffreg-pc2pc-0.2.0
 CKPT    ?= models/checkpoints/diffreg-pc2pc-0.2.0.pt
 
-.PHONY: serve test test-all train train-nonrigid train-i2c export export-nonrigid export-i2c bench golden install-service install-dev system-deps clean
+.PHONY: serve test test-all train train-nonrigid train-i2c train-depth export export-nonrigid export-i2c export-depth bench golden install-service install-dev system-deps clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -57,6 +57,13 @@ train-i2c: install-dev            ## mode=image_to_cloud RGB-only model: 3,000 r
 export-i2c: install-dev           ## i2c checkpoint -> artifacts/diffreg-i2c-0.1.0
 	$(BIN)/python export/export_i2c.py --checkpoint models/checkpoints/diffreg-i2c-0.1.0.pt --out artifacts/diffreg-i2c-0.1.0
 
+train-depth: install-dev          ## mode=image_to_cloud RGB-only depth net: render 1,500 rooms x 4 views, train from scratch
+	$(BIN)/python -m models.train_depth --threads 1 --rooms 1500 --views 4 --steps 5000 --batch 12 --overwrite
+
+export-depth: install-dev         ## depth checkpoint -> artifacts/diffreg-depth-0.1.0
+	$(BIN)/python export/export_depth.py --checkpoint models/checkpoints/diffreg-depth-0.1.0.pt \
+	  --out artifacts/diffreg-depth-0.1.0
+
 export: install-dev               ## checkpoint -> ONNX graphs + manifest (with parity check) + calibration (2 fits)
 	$(BIN)/python export/export_onnx.py --checkpoint $(CKPT) --out $(MODEL) \
 	  --set pose.ransac_iterations=50000 --set pose.min_confidence=0.0 --set diffusion.num_inference_steps=1
@@ -66,6 +73,8 @@ export: install-dev               ## checkpoint -> ONNX graphs + manifest (with 
 golden: install-dev               ## regenerate the tiny golden test artifacts (review the diff like code)
 	$(BIN)/python export/export_onnx.py --tiny-random --out tests/golden/tiny
 	$(BIN)/python export/export_onnx.py --tiny-random --variant nonrigid --out tests/golden/tiny-nonrigid
+	$(BIN)/python export/export_i2c.py --tiny-random --set pose.min_confidence=0.0 --out tests/golden/tiny-i2c
+	$(BIN)/python export/export_depth.py --tiny-random --out tests/golden/tiny-depth
 	$(BIN)/python tests/golden/make_cases.py
 
 bench: install-dev                ## every benchmark, as the committed bench/results/*.json were made (their meta.command), then the README tables

@@ -15,8 +15,10 @@ Splits:
     time, never copied); they start close to aligned (2-9 deg, 6-22 cm), so
   * real_7scenes_moved: the same pairs with the cloud moved by --real-motions random rigid motions each
     (rotation uniform over SO(3), up to 2 m), so that an answer near the identity cannot pass.
-Methods: diffreg RGB-D (depth back-projected, rigid 3D-3D model), diffreg RGB only (learned 2D-3D model +
-PnP, when the i2c model exists), and in the same run the classical reference for RGB-D: the same
+Methods: diffreg RGB-D (depth back-projected, rigid 3D-3D model), diffreg RGB only by route "depth" (the
+monocular depth net's prediction lifted, then the rigid model and a scale-aware ICP; ``diffreg_rgb``, the
+service default) and by route "matching" (learned 2D-3D model + PnP; ``diffreg_rgb_matching``), each when its
+model exists, and in the same run the classical reference for RGB-D: the same
 back-projected depth registered to the cloud by Open3D FPFH + RANSAC (and + ICP), bench/rigid.py's recipe.
 Metrics (2D3D-MATR / Diff-Reg protocol): registration recall = RMSE < 0.1 m over the cloud points between
 the estimated and the GT camera-frame positions; RRE, RTE of T_cloud_to_camera; inlier ratio = share of the
@@ -65,7 +67,7 @@ from service.errors import ModelContractError  # noqa: E402
 from service.pipeline.image_to_cloud import backproject  # noqa: E402
 from service.pipeline.images import Intrinsics  # noqa: E402
 from service.pipeline.pose import rotation_error_deg  # noqa: E402
-from service.settings import DEFAULT_I2C_MODEL_DIR, DEFAULT_MODEL_DIR  # noqa: E402
+from service.settings import DEFAULT_DEPTH_MODEL_DIR, DEFAULT_I2C_MODEL_DIR, DEFAULT_MODEL_DIR  # noqa: E402
 
 REAL = ROOT.parent / "shared" / "data" / "real" / "7scenes_redkitchen_2d3d"
 RMSE_MAX, INLIER_DIST = 0.1, 0.1
@@ -189,6 +191,9 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
         vals = [r["reproj_px"] for r in rows if r.get("reproj_px") is not None]
         out["median_reprojection_error_px"] = float(np.median(vals)) if vals else None
         out["median_num_inliers"] = float(np.median([r["num_inliers"] for r in rows]))
+    scales = [r["scale"] for r in rows if r.get("scale") is not None]
+    if scales:                                                            # route depth: the scale fitted
+        out["median_depth_scale_correction"] = float(np.median(scales))
     return out
 
 
@@ -212,18 +217,21 @@ def _rigid_dir(model_dir: Path, notes: list[str]) -> Path:
         return tmp
 
 
-def make_client(model_dir: Path, i2c_dir: Path | None, threads: int, nonrigid_dir: Path | None = None) -> Any:
+def make_client(model_dir: Path, i2c_dir: Path | None, threads: int, nonrigid_dir: Path | None = None,
+                depth_dir: Path | None = None) -> Any:
     from fastapi.testclient import TestClient
 
     from service.main import create_app
     from service.settings import Settings
     settings = Settings(model_dir=model_dir, i2c_model_dir=i2c_dir or Path("none"),
+                        depth_model_dir=depth_dir or Path("none"),
                         nonrigid_model_dir=nonrigid_dir or Path("none"),
                         ort_threads=threads, log_level="warning", request_timeout_s=600, max_upload_mb=500)
     return TestClient(create_app(settings), raise_server_exceptions=True)
 
 
-def run_diffreg(client: Any, use_depth: bool, num_hypotheses: int | None) -> Callable[[dict[str, Any]], dict[str, Any]]:
+def run_diffreg(client: Any, use_depth: bool, num_hypotheses: int | None, rgb_route: str | None = None
+                ) -> Callable[[dict[str, Any]], dict[str, Any]]:
     def run(case: dict[str, Any]) -> dict[str, Any]:
         k = case["k"]
         files = {"image": ("rgb.png", case["image_png"]), "cloud": ("cloud.ply", case["cloud_ply"])}
@@ -233,6 +241,8 @@ def run_diffreg(client: Any, use_depth: bool, num_hypotheses: int | None) -> Cal
                 "depth_scale": str(case["depth_scale"])}
         if num_hypotheses:
             data["num_hypotheses"] = str(num_hypotheses)
+        if rgb_route:
+            data["rgb_route"] = rgb_route
         t0 = time.perf_counter()
         r = client.post("/register", files=files, data=data)
         dt = time.perf_counter() - t0
@@ -243,7 +253,7 @@ def run_diffreg(client: Any, use_depth: bool, num_hypotheses: int | None) -> Cal
         return {"T": np.asarray(body["transformation"]), "time_s": dt, "pipeline_s": body["timings_ms"]["total"] / 1e3,
                 "ir": pixel_inlier_ratio(rows, case), "reproj_px": body.get("reprojection_error_px"),
                 "num_inliers": body["num_inliers"], "registered": body["registered"],
-                "timings_ms": body["timings_ms"]}
+                "scale": body.get("depth_scale_correction"), "timings_ms": body["timings_ms"]}
     return run
 
 
@@ -270,7 +280,10 @@ def run_identity(case: dict[str, Any]) -> dict[str, Any]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--model-dir", type=Path, default=DEFAULT_MODEL_DIR, help="rigid model (RGB-D path)")
-    ap.add_argument("--i2c-model-dir", type=Path, default=DEFAULT_I2C_MODEL_DIR, help="RGB-only model, if present")
+    ap.add_argument("--i2c-model-dir", type=Path, default=DEFAULT_I2C_MODEL_DIR,
+                    help="RGB-only model of route matching, if present")
+    ap.add_argument("--depth-model-dir", type=Path, default=DEFAULT_DEPTH_MODEL_DIR,
+                    help="RGB-only model of route depth, if present")
     ap.add_argument("--samples", type=int, default=40, help="synthetic held-out samples")
     ap.add_argument("--width", type=int, default=640)
     ap.add_argument("--height", type=int, default=480)
@@ -286,15 +299,20 @@ def main() -> None:
     notes: list[str] = []
     rigid_dir = _rigid_dir(args.model_dir, notes)
     i2c_dir = args.i2c_model_dir if (args.i2c_model_dir / "manifest.json").is_file() else None
+    depth_dir = args.depth_model_dir if (args.depth_model_dir / "manifest.json").is_file() else None
     if i2c_dir is None:
-        notes.append(f"no i2c model in {args.i2c_model_dir}: RGB-only not measured")
-    client = make_client(rigid_dir, i2c_dir, args.threads)
+        notes.append(f"no i2c model in {args.i2c_model_dir}: RGB-only route matching not measured")
+    if depth_dir is None:
+        notes.append(f"no depth model in {args.depth_model_dir}: RGB-only route depth not measured")
+    client = make_client(rigid_dir, i2c_dir, args.threads, depth_dir=depth_dir)
     client.__enter__()                                                     # runs the lifespan (loads the models)
     models = client.get("/models").json()
     methods: dict[str, Callable[[dict[str, Any]], dict[str, Any]]] = {
         "diffreg_rgbd": run_diffreg(client, True, args.hypotheses)}
+    if depth_dir is not None:
+        methods["diffreg_rgb"] = run_diffreg(client, False, args.hypotheses, "depth")
     if i2c_dir is not None:
-        methods["diffreg_rgb"] = run_diffreg(client, False, args.hypotheses)
+        methods["diffreg_rgb_matching"] = run_diffreg(client, False, args.hypotheses, "matching")
     if not args.no_open3d:
         methods["open3d_fpfh_ransac_rgbd"] = run_open3d_rgbd(icp=False)
         methods["open3d_fpfh_ransac_icp_rgbd"] = run_open3d_rgbd(icp=True)
@@ -338,8 +356,10 @@ def main() -> None:
 
     results["meta"] = {
         "rigid_model": {k: models["models"][0][k] for k in ("model_name", "version")},
-        "i2c_model": None if i2c_dir is None else {k: models["image_to_cloud"]["rgb"][k]
+        "i2c_model": None if i2c_dir is None else {k: models["image_to_cloud"]["rgb"]["routes"]["matching"][k]
                                                    for k in ("model_name", "version")},
+        "depth_model": None if depth_dir is None else {k: models["image_to_cloud"]["rgb"]["routes"]["depth"][k]
+                                                       for k in ("model_name", "version")},
         "num_hypotheses": args.hypotheses or "server default", "ort_threads": args.threads,
         "omp_num_threads": os.environ.get("OMP_NUM_THREADS"), "image_size": [args.width, args.height],
         "cloud_points": args.cloud_points,

@@ -148,6 +148,16 @@ def nonrigid_table(res: dict) -> str:
     return "\n".join(rows)
 
 
+def _rgb_models(m: dict) -> str:
+    """The RGB-only models a bench/image_to_cloud.py run measured (runs before the depth route name one)."""
+    i2c = f"{m['i2c_model']['model_name']} {m['i2c_model']['version']}" if m.get("i2c_model") else None
+    if "depth_model" not in m:
+        return f"RGB-only model {i2c or 'none'}, "
+    dep = m["depth_model"]
+    return ((f"RGB-only route depth (diffreg_rgb) {dep['model_name']} {dep['version']}, " if dep else "")
+            + (f"route matching (diffreg_rgb_matching) {i2c}, " if i2c else ""))
+
+
 def image_to_cloud_table(res: dict) -> str:
     rows = ["| split | method | pairs | recall (RMSE < 0.1 m) | median RMSE (m) | median RRE (°) | median RTE (m) | "
             "inlier ratio | median time (s) |", "|---|---|---|---|---|---|---|---|---|"]
@@ -162,7 +172,7 @@ def image_to_cloud_table(res: dict) -> str:
     m = res["meta"]
     notes = "; ".join(m.get("notes", []))
     rows += ["", f"`{m['command']}` — rigid model {m['rigid_model']['model_name']} {m['rigid_model']['version']}, "
-             f"RGB-only model {m['i2c_model']['model_name'] + ' ' + m['i2c_model']['version'] if m.get('i2c_model') else 'none'}, "
+             + _rgb_models(m) +
              f"{m['image_size'][0]}x{m['image_size'][1]} images, {m['cloud_points']:,}-point synthetic clouds, "
              f"{m['ort_threads']} ORT thread(s), {m['machine']}. {m['criteria']}. Times: {m['time']}."
              + (f" Notes: {notes}." if notes else "")]

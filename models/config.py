@@ -275,3 +275,30 @@ def tiny_i2c_config() -> I2CConfig:
         denoiser=I2CDenoiserConfig(feat_dim=24, num_heads=2, blocks=("self", "cross"), time_embed_dim=8),
         diffusion=DiffusionConfig(num_inference_steps=4),
     )
+
+
+@dataclass(frozen=True)
+class MonoDepthConfig(NestedConfig):
+    """Monocular depth CNN of the RGB-only image-to-cloud route (``models/depth.py``, issue #5).
+
+    RGB (1, 3, H, W) in [0, 1] and the pixel rays (1, 2, H, W) = ((u - cx) / fx, (v - cy) / fy) -> metric
+    depth (1, 1, H, W). The rays carry the intrinsics, so the net sees the field of view it must reason in.
+    """
+
+    model_name: str = "diffreg-depth"
+    version: str = "0.1.0"
+    variant: Literal["mono_depth"] = "mono_depth"
+    width: int = 160                   # training resolution (4:3); H, W must be multiples of 8
+    height: int = 120
+    channels: tuple[int, ...] = (32, 64, 128)      # encoder stages at 1/2, 1/4, 1/8
+    dilations: tuple[int, ...] = (2, 4, 8)         # context blocks at 1/8 (plus a global-pool branch)
+    mean: tuple[float, ...] = (0.485, 0.456, 0.406)
+    std: tuple[float, ...] = (0.229, 0.224, 0.225)
+    min_depth: float = 0.3             # m: training targets outside [min, max] are ignored
+    max_depth: float = 10.0
+    init_depth: float = 2.5            # m: the output bias at initialisation
+
+
+def tiny_depth_config() -> MonoDepthConfig:
+    """A random-init depth config small enough for test artifacts and smoke runs."""
+    return MonoDepthConfig(model_name="diffreg-depth-tiny", version="0.0.0", channels=(8, 12, 16), dilations=(2,))

@@ -83,12 +83,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             log.info(f"mode nonrigid disabled: no manifest.json in {nr_dir}")
         # RGB-D requests reuse the rigid pipeline; RGB-only ones need the i2c model (raises on mismatch)
         i2c = app.state.image_to_cloud = ImageToCloudPipeline.load(app.state.pipeline, settings.i2c_model_dir,
-                                                                   settings.ort_threads)
-        if i2c.i2c is not None:
-            log.info(f"mode image_to_cloud: RGB-D and RGB only, model {i2c.i2c.manifest.model_name} "
-                     f"{i2c.i2c.manifest.version} loaded from {settings.i2c_model_dir}")
+                                                                   settings.ort_threads, settings.depth_model_dir)
+        if i2c.rgb_available:
+            rgb = i2c.info()["rgb"]["route_models"]
+            log.info("mode image_to_cloud: RGB-D and RGB only, routes " + ", ".join(
+                f"{r} ({m['name']} {m['version']})" for r, m in rgb.items()))
         else:
-            log.info(f"mode image_to_cloud: RGB-D only (no manifest.json in {settings.i2c_model_dir})")
+            log.info(f"mode image_to_cloud: RGB-D only (no manifest.json in {settings.depth_model_dir} or "
+                     f"{settings.i2c_model_dir})")
         yield
         # uvicorn has stopped accepting and drained in-flight requests (timeout_graceful_shutdown); async jobs
         # that are still queued or running are cancelled at their next step, then the workers are joined

@@ -81,8 +81,11 @@ def models(request: Request) -> dict[str, Any]:
     out: dict[str, Any] = {"models": [{"mode": "rigid", **_pipeline(request).info()},
                                       *([{"mode": "nonrigid", **nr.info()}] if nr is not None else [])]}
     if i2c is not None:   # RGB-D runs on the rigid model above; RGB only on its own model, when there is one
+        routes = {"depth": i2c.mono, "matching": i2c.i2c}
         out["image_to_cloud"] = {"rgbd": {"model": _model_ref(i2c.rigid), "mode": "rigid"},
-                                 "rgb": None if i2c.i2c is None else {"mode": "image_to_cloud", **i2c.i2c.info()}}
+                                 "rgb": None if not i2c.rgb_available else
+                                 {"mode": "image_to_cloud", **routes[i2c.rgb_routes()[0]].info(),  # type: ignore[union-attr]
+                                  "routes": {r: routes[r].info() for r in i2c.rgb_routes()}}}  # type: ignore[union-attr]
     return out
 
 
@@ -316,6 +319,8 @@ _I2C_FORM = {"type": "object", "title": "image to cloud (mode=image_to_cloud)",
                                  "\"cy\": ..}, pixels of the uploaded image"},
                   "depth_scale": {"type": "number", "exclusiveMinimum": 0, "description": "depth / depth_scale = "
                                   "metres (default 1000)"},
+                  "rgb_route": {"type": "string", "enum": ["auto", "depth", "matching"], "description": "without "
+                                "depth: predicted depth + 3-D registration, or 2-D / 3-D matches + PnP"},
                   "units": {"type": "string", "enum": ["m", "cm", "mm"]},
                   "num_steps": {"type": "integer", "minimum": 1, "maximum": 100}, "seed": {"type": "integer"},
                   "num_hypotheses": {"type": "integer", "minimum": 1, "maximum": 16},
@@ -372,7 +377,8 @@ def _prepare_image_to_cloud(request: Request, inp: ImageToCloudInputs, settings:
     opts = inp.opts
     if inp.depth is None and not pipeline.rgb_available:
         raise BadInput("mode=image_to_cloud without depth needs the RGB-only image-to-cloud model, which this server "
-                       "does not have (DIFFREG_I2C_MODEL_DIR): send the 'depth' file too (16-bit PNG registered to "
+                       "does not have (DIFFREG_DEPTH_MODEL_DIR, DIFFREG_I2C_MODEL_DIR): send the 'depth' file too "
+                       "(16-bit PNG registered to "
                        "the image, depth_scale units per metre)", field="depth")
     cloud = apply_units(inp.cloud, opts.units)
     check_geometry(cloud, "cloud")
@@ -387,7 +393,7 @@ def _prepare_image_to_cloud(request: Request, inp: ImageToCloudInputs, settings:
     def call_i2c(token: CancelToken) -> ImageToCloudResult:
         r = pipeline.register(inp.image, cloud, inp.intrinsics, inp.depth, depth_scale, num_steps=opts.num_steps,
                               seed=opts.seed, num_hypotheses=k_hyp, refine=opts.refine, voxel_size=opts.voxel_size,
-                              progress=token.check, escalate_to=escalate)
+                              progress=token.check, escalate_to=escalate, rgb_route=opts.rgb_route)
         r.transformation[:3, 3] /= f_m                                     # back in the cloud's units
         return r
     return pipeline, call_i2c, opts, timeout_s, warnings

@@ -65,6 +65,10 @@ class RegisterOptions(BaseModel):
                                                "{fx, fy, cx, cy} in pixels (a JSON object in a form field)")
     depth_scale: float | None = Field(None, gt=0, le=1e6, allow_inf_nan=False, description="mode=image_to_cloud: "
                                       "depth value / depth_scale = metres (default 1000: millimetres)")
+    rgb_route: str = Field("auto", pattern="^(auto|depth|matching)$", description="mode=image_to_cloud without "
+                           "depth: depth = predict a depth map, then register it in 3-D (the default when the "
+                           "server has the depth model); matching = learned 2-D / 3-D matches + PnP; auto = the "
+                           "server's default (see /readyz image_to_cloud.rgb.routes)")
 
     @model_validator(mode="after")
     def _check_prior(self) -> "RegisterOptions":
@@ -200,8 +204,13 @@ class ImageToCloudResponse(BaseModel):
     transformation: list[list[float]] = Field(..., description="4x4 T_cloud_to_camera: p_cam = R p_cloud + t "
                                               "(x right, y down, z forward; pixel = K p_cam / z); translation in "
                                               "the cloud's units", examples=[EXAMPLE_T])
-    used_depth: bool = Field(..., description="true: the depth map was back-projected and registered in 3-D; "
-                             "false: RGB only (learned 2-D/3-D matches + PnP)")
+    used_depth: bool = Field(..., description="true: the uploaded depth map was back-projected and registered in "
+                             "3-D; false: RGB only (see route)")
+    route: str = Field(..., description="rgbd: the uploaded depth; depth: RGB only, a predicted depth map "
+                       "registered in 3-D; matching: RGB only, learned 2-D / 3-D matches + PnP")
+    depth_scale_correction: float | None = Field(None, description="route depth: the factor the predicted depth "
+                                                 "was scaled by to fit the cloud (1 = the network's metric scale "
+                                                 "was right)")
     registered: bool = Field(..., description="false when no pose was found (RGB only: PnP had < 6 inliers); the "
                              "transformation is then the identity")
     correspondences: list[tuple[float, float, int, float, float]] = Field(
@@ -230,8 +239,8 @@ class ImageToCloudResponse(BaseModel):
     seed: int
     warnings: list[str] = Field(default_factory=list)
     timings_ms: dict[str, float]
-    model: ModelRef = Field(..., description="the model that answered: the rigid model for RGB-D, the "
-                            "image-to-cloud model for RGB only")
+    model: ModelRef = Field(..., description="the model that answered: the rigid model for RGB-D, the depth "
+                            "model (route depth) or the image-to-cloud model (route matching) for RGB only")
     request_id: str
 
 
@@ -299,6 +308,8 @@ def image_to_cloud_response(result: "ImageToCloudResult", request_id: str,
             for u, v, j, c, e in result.correspondences]
     return ImageToCloudResponse(
         transformation=result.transformation.tolist(), used_depth=result.used_depth, registered=result.registered,
+        route=result.route, depth_scale_correction=None if result.depth_scale_correction is None
+        else round(result.depth_scale_correction, 6),
         correspondences=rows, num_correspondences=len(rows), num_inliers=result.num_inliers,
         inlier_threshold_px=round(result.inlier_threshold_px, 3),
         reprojection_error_px=None if result.reprojection_error_px is None else round(result.reprojection_error_px, 3),

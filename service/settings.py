@@ -11,6 +11,7 @@ from service.pipeline import DEFAULT_HYPOTHESES, ESCALATE_HYPOTHESES
 DEFAULT_MODEL_DIR = Path(__file__).resolve().parents[1] / "artifacts" / "diffreg-pc2pc-0.2.0"
 DEFAULT_NONRIGID_MODEL_DIR = Path(__file__).resolve().parents[1] / "artifacts" / "diffreg-nonrigid-0.1.1"
 DEFAULT_I2C_MODEL_DIR = Path(__file__).resolve().parents[1] / "artifacts" / "diffreg-i2c-0.1.0"
+DEFAULT_DEPTH_MODEL_DIR = Path(__file__).resolve().parents[1] / "artifacts" / "diffreg-depth-0.1.0"
 
 
 class Settings(BaseSettings):
@@ -22,6 +23,9 @@ class Settings(BaseSettings):
     i2c_model_dir: Path | None = Field(DEFAULT_I2C_MODEL_DIR, description="learned model of mode=image_to_cloud "
                                        "for RGB-only requests; a folder without manifest.json (or 'none') disables "
                                        "them (RGB-D requests use the rigid model and always work)")
+    depth_model_dir: Path | None = Field(DEFAULT_DEPTH_MODEL_DIR, description="monocular depth model of "
+                                         "mode=image_to_cloud for RGB-only requests (route depth, the default when "
+                                         "present); a folder without manifest.json (or 'none') disables that route")
     max_image_pixels: int = Field(4096 * 4096, ge=256, description="largest accepted image or depth map, pixels "
                                   "(checked from the file header before decoding)")
     ort_threads: int = Field(2, ge=1, le=64, description="onnxruntime intra-op threads per process")

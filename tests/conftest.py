@@ -10,6 +10,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 GOLDEN = ROOT / "tests" / "golden" / "tiny"
 GOLDEN_NONRIGID = ROOT / "tests" / "golden" / "tiny-nonrigid"
+GOLDEN_DEPTH = ROOT / "tests" / "golden" / "tiny-depth"      # python export/export_depth.py --tiny-random
 REAL = (ROOT.parent / "shared" / "data" / "real").resolve()
 TRAINED = ROOT / "artifacts" / "diffreg-pc2pc-0.2.0"
 TRAINED_NONRIGID = ROOT / "artifacts" / "diffreg-nonrigid-0.1.1"
@@ -64,8 +65,9 @@ def make_client(model_dir: Path, **overrides: object) -> "Iterator[object]":
     from service.main import create_app
     from service.settings import Settings
 
-    if model_dir == GOLDEN:                     # the golden rigid model comes with the golden non-rigid one
+    if model_dir == GOLDEN:                     # the golden rigid model comes with the golden non-rigid and depth ones
         overrides.setdefault("nonrigid_model_dir", GOLDEN_NONRIGID)
+        overrides.setdefault("depth_model_dir", GOLDEN_DEPTH)
     app = create_app(Settings(model_dir=model_dir, **overrides))
     with TestClient(app, raise_server_exceptions=False) as c:
         yield c

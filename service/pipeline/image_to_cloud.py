@@ -9,7 +9,16 @@ With a depth map (RGB-D), no learned 2-D model is needed: the depth is a cloud i
           -> T_camera_to_cloud, inverted -> T_cloud_to_camera
           -> its correspondences, source points replaced by their pixels: 2-D / 3-D correspondences
 
-RGB only (needs the learned image-to-cloud model, variant "i2c", DIFFREG_I2C_MODEL_DIR):
+RGB only, route "depth" (the default when the monocular depth model, variant "mono_depth",
+DIFFREG_DEPTH_MODEL_DIR, is loaded): lift the image, then register it like RGB-D
+
+    image -> depth.onnx at about its training size (``MonoDepthModel``) -> predicted depth (h, w), K scaled
+          -> pixels on depth edges dropped (``edge_mask``: a smeared boundary is a wall of flying points)
+          -> back-project -> RegistrationPipeline.register(source = lifted cloud, target = cloud)
+          -> ``pose.scale_icp`` (point-to-plane ICP with a scale: a monocular depth is metric only roughly)
+          -> T_camera_to_cloud for the rescaled lifted cloud, inverted -> T_cloud_to_camera
+
+RGB only, route "matching" (the learned image-to-cloud model, variant "i2c", DIFFREG_I2C_MODEL_DIR):
 
     image -> resized to about the model's training pixel count (K scaled with it) -> backbone.onnx once
           (image patches + cloud superpoints) -> DDIM loop with denoiser.onnx over the P x M matching matrix
@@ -41,7 +50,9 @@ from service.pipeline.ddim import DdimSchedule
 from service.pipeline.sampler import sample
 from service.pipeline.images import Intrinsics
 from service.pipeline.manifest import ModelManifest
-from service.pipeline.pose import make_transform
+from service.pipeline.mono_depth import MonoDepthModel
+from service.pipeline.pose import fitness_rmse, make_transform, scale_icp
+from service.pipeline.preprocess import voxel_downsample
 from service.pipeline.preprocess import CloudInputs
 
 log = logging.getLogger("diffreg")
@@ -56,6 +67,12 @@ BACKBONE_INPUTS = ("image", "img_pixels", "cloud_patch_feats", "cloud_point_feat
 BACKBONE_OUTPUTS = ("img_feats", "cloud_feats")
 DENOISER_INPUTS = ("x_t", "t", "img_feats", "cloud_feats", "img_pixels", "cloud_points_c")
 NOISE_KINDS = {"gaussian": "deformable", "deformable": "deformable", "rigid": "rigid"}   # -> ddim.initial_noise
+RGB_ROUTES = ("auto", "depth", "matching")
+LIFT = {"edge_log_jump": 0.05,          # drop a pixel whose log depth differs from a 4-neighbour's by more
+        "scale_range": (0.8, 1.25),     # metric scale correction searched by scale_icp (coarse pass)
+        "icp_voxel": 0.05,              # m, lifted cloud grid for scale_icp
+        "icp_gates": (0.1, 0.05),       # m, coarse then fine correspondence gate
+        "icp_iterations": 30}
 
 
 # ------------------------------------------------------------------------------------------------- geometry
@@ -82,6 +99,21 @@ def backproject(depth: NDArray[np.integer], k: Intrinsics, depth_scale: float,
     z = depth[v, u].astype(np.float64) / float(depth_scale)
     pts = np.stack([(u - k.cx) / k.fx * z, (v - k.cy) / k.fy * z, z], axis=1)
     return pts, np.stack([u, v], axis=1).astype(np.float64)
+
+
+def edge_mask(depth: NDArray[np.floating], max_log_jump: float) -> NDArray[np.bool_]:
+    """(h, w) depth -> True where no 4-neighbour's log depth differs by more than ``max_log_jump`` (a predicted
+    depth map is smooth across occlusion boundaries: back-projected, those pixels are a curtain of points in
+    mid air between the two surfaces)."""
+    ld = np.log(np.maximum(depth, 1e-6))
+    ok = np.ones(depth.shape, dtype=bool)
+    dx = np.abs(np.diff(ld, axis=1)) > max_log_jump
+    dy = np.abs(np.diff(ld, axis=0)) > max_log_jump
+    ok[:, 1:] &= ~dx
+    ok[:, :-1] &= ~dx
+    ok[1:, :] &= ~dy
+    ok[:-1, :] &= ~dy
+    return ok
 
 
 def project(t_cloud_to_camera: F64, k: Intrinsics, points: F64) -> tuple[F64, F64]:
@@ -185,7 +217,9 @@ class ImageToCloudResult:
     num_depth_points: int                # back-projected pixels registered (0 without depth)
     image_size: tuple[int, int]          # (width, height) of the uploaded image
     intrinsics: Intrinsics
-    model: dict[str, str]                # the model that answered (rigid for RGB-D, i2c for RGB only)
+    model: dict[str, str]                # the model that answered (rigid for RGB-D, i2c / depth for RGB only)
+    route: str = "rgbd"                  # rgbd | depth (lifted RGB only) | matching (2-D / 3-D matches + PnP)
+    depth_scale_correction: float | None = None   # route depth: factor applied to the predicted depth
     fitness: float | None = None         # RGB-D: of the depth cloud on the cloud (rigid mode's semantics)
     inlier_rmse: float | None = None
     status: str | None = None            # RGB-D: the rigid calibration's; RGB only: "failed" without a pose
@@ -281,57 +315,92 @@ class I2CModel:
 # ------------------------------------------------------------------------------------------------- pipeline
 
 class ImageToCloudPipeline:
-    """RGB-D through the loaded rigid pipeline (always available); RGB only through an ``I2CModel``."""
+    """RGB-D through the loaded rigid pipeline (always available); RGB only through a ``MonoDepthModel`` (route
+    "depth": lift, then the rigid pipeline) and / or an ``I2CModel`` (route "matching")."""
 
-    def __init__(self, rigid: RegistrationPipeline, i2c: I2CModel | None = None) -> None:
+    def __init__(self, rigid: RegistrationPipeline, i2c: I2CModel | None = None,
+                 mono: MonoDepthModel | None = None) -> None:
         self.rigid = rigid
         self.i2c = i2c
-        self.manifest = rigid.manifest if i2c is None else i2c.manifest   # what /models shows for the mode
+        self.mono = mono
+        rgb = mono if mono is not None else i2c
+        self.manifest = rigid.manifest if rgb is None else rgb.manifest   # what /models shows for the mode
 
     @classmethod
-    def load(cls, rigid: RegistrationPipeline, i2c_dir: Path | str | None, threads: int = 2) -> "ImageToCloudPipeline":
-        """``i2c_dir`` without a manifest.json (or None) disables RGB-only requests; a present but broken model
+    def load(cls, rigid: RegistrationPipeline, i2c_dir: Path | str | None, threads: int = 2,
+             depth_dir: Path | str | None = None) -> "ImageToCloudPipeline":
+        """A folder without a manifest.json (or None) disables its RGB-only route; a present but broken model
         raises ModelContractError (the service must not become ready)."""
-        if i2c_dir is None or not (Path(i2c_dir) / "manifest.json").is_file():
-            return cls(rigid, None)
-        if _cv2() is None:
-            raise ModelContractError(f"{i2c_dir}: the image-to-cloud model needs OpenCV (pip install "
-                                     "opencv-python-headless) for PnP")
-        return cls(rigid, I2CModel.load(i2c_dir, threads))
+        def present(d: Path | str | None) -> bool:
+            return d is not None and (Path(d) / "manifest.json").is_file()
+        i2c = None
+        if present(i2c_dir):
+            if _cv2() is None:
+                raise ModelContractError(f"{i2c_dir}: the image-to-cloud model needs OpenCV (pip install "
+                                         "opencv-python-headless) for PnP")
+            i2c = I2CModel.load(i2c_dir, threads)  # type: ignore[arg-type]
+        mono = MonoDepthModel.load(depth_dir, threads) if present(depth_dir) else None  # type: ignore[arg-type]
+        return cls(rigid, i2c, mono)
 
     @property
     def rgb_available(self) -> bool:
-        return self.i2c is not None
+        return self.i2c is not None or self.mono is not None
+
+    def rgb_routes(self) -> list[str]:
+        """The RGB-only routes this server can take, the default first."""
+        return [r for r, m in (("depth", self.mono), ("matching", self.i2c)) if m is not None]
 
     def register(self, image: NDArray[np.uint8], cloud: NDArray[np.floating], intrinsics: Intrinsics,
                  depth: NDArray[np.integer] | None = None, depth_scale: float = 1000.0, *,
                  num_steps: int | None = None, seed: int = 0, num_hypotheses: int = DEFAULT_HYPOTHESES,
                  refine: bool = True, voxel_size: float | None = None,
-                 progress: Progress | None = None, escalate_to: int | None = ESCALATE_HYPOTHESES) -> ImageToCloudResult:
+                 progress: Progress | None = None, escalate_to: int | None = ESCALATE_HYPOTHESES,
+                 rgb_route: str = "auto") -> ImageToCloudResult:
         """image (H, W, 3) uint8, cloud (n, 3) metres, intrinsics of the image, optional depth (H, W) registered
-        to the image (value / depth_scale = metres) -> ImageToCloudResult (T_cloud_to_camera)."""
+        to the image (value / depth_scale = metres) -> ImageToCloudResult (T_cloud_to_camera). Without depth,
+        ``rgb_route`` picks the RGB-only route: auto (the first of ``rgb_routes()``), depth or matching."""
         tick: Progress = progress or (lambda stage, done, total: None)
         cloud64 = np.asarray(cloud, np.float64)
         if depth is not None:
             return self._rgbd(image, cloud64, intrinsics, depth, depth_scale, num_steps, seed, num_hypotheses,
                               refine, voxel_size, tick, escalate_to)
-        if self.i2c is None:
+        routes = self.rgb_routes()
+        if not routes:
             raise BadInput("this server registers images to clouds only with a depth map: send the 'depth' field "
                            "(16-bit PNG registered to the image); it has no RGB-only image-to-cloud model "
-                           "(DIFFREG_I2C_MODEL_DIR)", field="depth")
+                           "(DIFFREG_DEPTH_MODEL_DIR, DIFFREG_I2C_MODEL_DIR)", field="depth")
+        if rgb_route not in RGB_ROUTES:
+            raise BadInput(f"rgb_route {rgb_route!r}: one of {list(RGB_ROUTES)}", field="rgb_route")
+        route = routes[0] if rgb_route == "auto" else rgb_route
+        if route not in routes:
+            raise BadInput(f"rgb_route {route!r} is not available on this server (available: {routes})",
+                           field="rgb_route")
+        if route == "depth":
+            return self._rgb_lifted(image, cloud64, intrinsics, num_steps, seed, num_hypotheses, refine, voxel_size,
+                                    tick, escalate_to)
         return self._rgb(image, cloud64, intrinsics, num_steps, seed, num_hypotheses, tick)
 
     # ---------------------------------------------------------------------------------------------- RGB-D
     def _rgbd(self, image: NDArray[np.uint8], cloud: F64, k: Intrinsics, depth: NDArray[np.integer],
               depth_scale: float, num_steps: int | None, seed: int, num_hypotheses: int, refine: bool,
               voxel_size: float | None, tick: Progress, escalate_to: int | None) -> ImageToCloudResult:
-        h, w = image.shape[:2]
         tick("backproject", 0, 1)
         t0 = time.perf_counter()
         pts, pix = backproject(depth, k, depth_scale)
         ms = {"backproject": round((time.perf_counter() - t0) * 1000.0, 2)}
         if len(pts) < 3:
             raise BadInput(f"depth: only {len(pts)} valid pixels", field="depth")
+        return self._lifted_register(image, cloud, k, pts, pix, num_steps, seed, num_hypotheses, refine, voxel_size,
+                                     tick, escalate_to, ms, t0, None)
+
+    def _lifted_register(self, image: NDArray[np.uint8], cloud: F64, k: Intrinsics, pts: F64, pix: F64,
+                         num_steps: int | None, seed: int, num_hypotheses: int, refine: bool,
+                         voxel_size: float | None, tick: Progress, escalate_to: int | None, ms: dict[str, float],
+                         t0: float, mono: MonoDepthModel | None) -> ImageToCloudResult:
+        """Camera-frame points ``pts`` (n, 3) seen at ``pix`` (n, 2) (uploaded image pixels) -> the rigid
+        registration onto the cloud -> the result. ``mono``: the points are a predicted depth (route "depth"):
+        their scale is corrected by ``pose.scale_icp`` after the registration."""
+        h, w = image.shape[:2]
         try:
             r = self.rigid.register(pts, cloud, num_steps=num_steps, seed=seed, voxel_size=voxel_size,
                                     refine=refine, num_hypotheses=num_hypotheses, progress=tick,
@@ -343,7 +412,22 @@ class ImageToCloudPipeline:
                 raise BadInput(e.detail.replace("target:", "cloud:", 1), field="cloud") from None
             raise
         t1 = time.perf_counter()
-        t_c2cam = np.linalg.inv(r.transformation)
+        t_cam2c, scale = r.transformation, None
+        if mono is not None:
+            tick("scale", 0, 1)
+            cfg = LIFT
+            ref = voxel_downsample(cloud, float(r.voxel_size)).astype(np.float64)
+            tree = cKDTree(ref)
+            src = voxel_downsample(pts, float(cfg["icp_voxel"])).astype(np.float64)
+            lo, hi = cfg["scale_range"]
+            g0, g1 = cfg["icp_gates"]
+            s0, t_cam2c = scale_icp(src, tree, ref, t_cam2c, g0, cfg["icp_iterations"], scale_range=(lo, hi))
+            s1, t_cam2c = scale_icp(src * s0, tree, ref, t_cam2c, g1, cfg["icp_iterations"],
+                                    scale_range=(0.9, 1.1))
+            scale = s0 * s1
+            ms["scale"] = round((time.perf_counter() - t1) * 1000.0, 2)
+            t1 = time.perf_counter()
+        t_c2cam = np.linalg.inv(t_cam2c)
         t_c2cam[3] = [0.0, 0.0, 0.0, 1.0]
         corr = r.correspondences
         si, ci = corr[:, 0].astype(np.int64), corr[:, 1].astype(np.int64)
@@ -352,13 +436,38 @@ class ImageToCloudPipeline:
         ms.update({key: v for key, v in r.timings_ms.items() if key != "total"})
         ms["correspondences"] = round((time.perf_counter() - t1) * 1000.0, 2)
         ms["total"] = round((time.perf_counter() - t0) * 1000.0, 2)     # wall time ("chains" overlap)
+        fitness, rmse = r.fitness, r.inlier_rmse
+        if scale is not None:      # the rigid answer's fitness was of the unscaled cloud: re-measure
+            fitness, rmse = fitness_rmse(pts * scale, cKDTree(cloud), t_cam2c, 2.0 * float(r.voxel_size))
         return ImageToCloudResult(
-            transformation=t_c2cam, used_depth=True, registered=True, correspondences=rows, num_inliers=n_in,
-            inlier_threshold_px=thr, reprojection_error_px=med, num_steps=r.num_steps, seed=seed,
+            transformation=t_c2cam, used_depth=mono is None, registered=True, correspondences=rows,
+            num_inliers=n_in, inlier_threshold_px=thr, reprojection_error_px=med, num_steps=r.num_steps, seed=seed,
             num_superpoints={"depth": r.num_superpoints["source"], "cloud": r.num_superpoints["target"]},
-            num_depth_points=len(pts), image_size=(w, h), intrinsics=k, model=_model_ref(self.rigid.manifest),
-            fitness=r.fitness, inlier_rmse=r.inlier_rmse, status=r.status, confidence=r.confidence,
-            trust_reasons=r.trust_reasons, timings_ms=ms)
+            num_depth_points=len(pts), image_size=(w, h), intrinsics=k,
+            model=_model_ref(self.rigid.manifest if mono is None else mono.manifest),
+            fitness=fitness, inlier_rmse=rmse, status=r.status, confidence=r.confidence,
+            trust_reasons=r.trust_reasons, timings_ms=ms, route="rgbd" if mono is None else "depth",
+            depth_scale_correction=scale)
+
+    # ---------------------------------------------------------------------------------------------- RGB lifted
+    def _rgb_lifted(self, image: NDArray[np.uint8], cloud: F64, k: Intrinsics, num_steps: int | None, seed: int,
+                    num_hypotheses: int, refine: bool, voxel_size: float | None, tick: Progress,
+                    escalate_to: int | None) -> ImageToCloudResult:
+        m = self.mono
+        assert m is not None
+        h, w = image.shape[:2]
+        tick("depth", 0, 1)
+        t0 = time.perf_counter()
+        depth, ks, net_ms = m.predict(image, k)
+        keep = edge_mask(depth, float(LIFT["edge_log_jump"]))
+        pts, pix_s = backproject(np.where(keep, depth, 0.0), ks, 1.0)
+        sx, sy = depth.shape[1] / w, depth.shape[0] / h
+        pix = np.stack([(pix_s[:, 0] + 0.5) / sx - 0.5, (pix_s[:, 1] + 0.5) / sy - 0.5], axis=1)
+        ms = {"depth_net": round(net_ms, 2), "depth": round((time.perf_counter() - t0) * 1000.0, 2)}
+        if len(pts) < 3:
+            raise BadInput("image: the predicted depth has fewer than 3 usable pixels", field="image")
+        return self._lifted_register(image, cloud, k, pts, pix, num_steps, seed, num_hypotheses, refine, voxel_size,
+                                     tick, escalate_to, ms, t0, m)
 
     # ---------------------------------------------------------------------------------------------- RGB only
     def _rgb(self, image: NDArray[np.uint8], cloud: F64, k: Intrinsics, num_steps: int | None, seed: int,
@@ -412,10 +521,13 @@ class ImageToCloudPipeline:
             num_inliers=n_in, inlier_threshold_px=thr, reprojection_error_px=med, num_steps=steps, seed=seed,
             num_superpoints={"patches": len(pix_small), "cloud": len(ci.points_c)}, num_depth_points=0,
             image_size=(w, h), intrinsics=k, model=_model_ref(m.manifest),
-            status=None if registered else "failed", timings_ms=ms)
+            status=None if registered else "failed", timings_ms=ms, route="matching")
 
     def info(self) -> dict[str, Any]:
         """What /models and /readyz say about the mode."""
+        routes = self.rgb_routes()
+        models = {"depth": self.mono, "matching": self.i2c}
         return {"rgbd": {"available": True, "model": _model_ref(self.rigid.manifest)},
-                "rgb": {"available": self.i2c is not None,
-                        "model": _model_ref(self.i2c.manifest) if self.i2c is not None else None}}
+                "rgb": {"available": bool(routes), "routes": routes,
+                        "model": _model_ref(models[routes[0]].manifest) if routes else None,   # type: ignore[union-attr]
+                        "route_models": {r: _model_ref(models[r].manifest) for r in routes}}}   # type: ignore[union-attr]

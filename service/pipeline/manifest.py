@@ -12,6 +12,7 @@ from service.pipeline.graphs import OrtGraph
 
 SUPPORTED_FORMAT_VERSIONS = (1,)
 REQUIRED_GRAPHS = ("backbone", "denoiser")
+VARIANT_GRAPHS = {"mono_depth": ("depth",)}   # one-pass models: their graphs, and no DDIM schedule
 
 
 @dataclass(frozen=True)
@@ -43,7 +44,8 @@ class ModelManifest:
         return {"model_name": d["model_name"], "version": d["version"], "variant": d.get("variant"),
                 "git_commit": d.get("git_commit"), "exported_at": d.get("exported_at"),
                 "graphs": {k: {"file": v["file"], "sha256": v["sha256"]} for k, v in d["graphs"].items()},
-                "config": d["config"], "default_num_steps": len(d["schedule"]["timesteps"]) - 1}
+                "config": d["config"],
+                "default_num_steps": len(d["schedule"]["timesteps"]) - 1 if "schedule" in d else None}
 
     @classmethod
     def load(cls, model_dir: Path) -> "ModelManifest":
@@ -54,14 +56,19 @@ class ModelManifest:
             raise ModelContractError(f"no manifest.json in {model_dir}") from e
         except (OSError, ValueError) as e:
             raise ModelContractError(f"unreadable manifest {path}: {e}") from e
-        for key in ("format_version", "model_name", "version", "config", "schedule", "graphs"):
+        if not isinstance(data, dict):
+            raise ModelContractError(f"manifest {path} is not a JSON object")
+        one_pass = VARIANT_GRAPHS.get(data.get("variant"))  # type: ignore[arg-type]
+        for key in ("format_version", "model_name", "version", "config", "graphs") + (() if one_pass else ("schedule",)):
             if key not in data:
                 raise ModelContractError(f"manifest {path} lacks required key {key!r}")
         if data["format_version"] not in SUPPORTED_FORMAT_VERSIONS:
             raise ModelContractError(f"manifest format_version {data['format_version']} not in {SUPPORTED_FORMAT_VERSIONS}")
-        for g in REQUIRED_GRAPHS:
+        for g in one_pass or REQUIRED_GRAPHS:
             if g not in data["graphs"]:
                 raise ModelContractError(f"manifest {path} declares no {g!r} graph")
+        if one_pass:
+            return cls(path, data)
         sch = data["schedule"]
         ab, ts = sch.get("alpha_bar", []), sch.get("timesteps", [])
         if len(ab) != sch.get("num_train_timesteps") or not ts or ts[-1] != 0 or any(a <= b for a, b in zip(ts, ts[1:])):

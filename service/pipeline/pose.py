@@ -244,6 +244,25 @@ def rotvec_to_matrix(w: F64) -> F64:
     return np.eye(3) + np.sin(th) * kx + (1.0 - np.cos(th)) * kx @ kx
 
 
+class _LazyNormals:
+    """PCA normals of target points (``k`` neighbours; sign arbitrary), computed once each, only when a target
+    point is first matched."""
+
+    def __init__(self, tree: cKDTree, ref: F64, k: int, workers: int) -> None:
+        self.tree, self.ref, self.workers = tree, ref, workers
+        self.k = min(int(k), len(ref))
+        self.normals = np.zeros((len(ref), 3))
+        self.have = np.zeros(len(ref), dtype=bool)
+
+    def __call__(self, jj: NDArray[np.int64]) -> F64:
+        need = np.unique(jj[~self.have[jj]])
+        if len(need):
+            _, nb = self.tree.query(self.ref[need], k=self.k, workers=self.workers)
+            self.normals[need] = pca_frames(self.ref[nb])[0]
+            self.have[need] = True
+        return self.normals[jj]
+
+
 def icp_point_to_plane(src: F64, ref_tree: cKDTree, ref: F64, init: F64, max_distance: float, iterations: int,
                        normal_k: int = 10, workers: int = 1, tolerance: float = 0.0) -> F64:
     """Point-to-plane ICP from init (Chen & Medioni; what Open3D's TransformationEstimationPointToPlane does):
@@ -260,22 +279,15 @@ def icp_point_to_plane(src: F64, ref_tree: cKDTree, ref: F64, init: F64, max_dis
     real scans takes 2x the steps for changes under 0.01 deg (some pairs end in a 2-cycle of two nearest-point
     sets and use every iteration)."""
     transform = init.copy()
-    normals = np.zeros((len(ref), 3))
-    have = np.zeros(len(ref), dtype=bool)
-    k = min(int(normal_k), len(ref))
+    normals = _LazyNormals(ref_tree, ref, normal_k, workers)
     for _ in range(iterations):
         moved = apply_transform(transform, src)
         d, j = ref_tree.query(moved, k=1, distance_upper_bound=max_distance, workers=workers)
         ok = np.isfinite(d)
-        if ok.sum() < 10 or k < 3:
+        if ok.sum() < 10 or normals.k < 3:
             break
         jj = j[ok]
-        need = np.unique(jj[~have[jj]])
-        if len(need):
-            _, nb = ref_tree.query(ref[need], k=k, workers=workers)
-            normals[need] = pca_frames(ref[nb])[0]
-            have[need] = True
-        p, n = moved[ok], normals[jj]
+        p, n = moved[ok], normals(jj)
         r = ((p - ref[jj]) * n).sum(1)
         a = np.concatenate([np.cross(p, n), n], axis=1)                   # d r / d (w, t)
         h = a.T @ a
@@ -301,6 +313,45 @@ def refine_icp(src: F64, ref_tree: cKDTree, ref: F64, init: F64, max_distance: f
     if method not in ICP_METHODS:
         raise ValueError(f"unknown ICP method {method!r}")
     return icp_point_to_point(src, ref_tree, ref, init, max_distance, iterations, dof, gravity, workers)
+
+
+def scale_icp(src: F64, ref_tree: cKDTree, ref: F64, init: F64, max_distance: float, iterations: int,
+              scale_range: tuple[float, float] = (0.5, 2.0), normal_k: int = 10, workers: int = 1
+              ) -> tuple[float, F64]:
+    """Point-to-plane ICP with a scale (7 degrees of freedom) for a source whose metric scale is only
+    approximate (a monocular depth cloud): -> (s, transform (4, 4)) with ref ~ transform(s * src).
+
+    Each step minimises sum ((m' - q) . n_q)^2 over the pairs (m = the moved source point, nearest q within
+    ``max_distance``), m' = e^ds R_w (m - mu) + mu + dt about the pairs' centroid mu, linearised in (w, dt, ds):
+    the Jacobian row of a pair is [(m - mu) x n, n, n . (m - mu)]. Unconstrained directions are damped by a
+    small ridge term, as in ``icp_point_to_plane``; s stays inside ``scale_range``.
+
+    Why point-to-plane, not a least-squares similarity of point pairs (Umeyama inside ICP): with partial
+    overlap the point-pair optimum shrinks the source towards the dense part of the target (measured on 12
+    lifted views with 8 % too-small depth: s = 0.74 and a 1 m error); along the normals, a shrunk source
+    pays wherever two parallel surfaces (floor and table top, facing walls) are both seen."""
+    s, r_t, t_t = 1.0, init[:3, :3].copy(), init[:3, 3].copy()
+    normals = _LazyNormals(ref_tree, ref, normal_k, workers)
+    for _ in range(iterations):
+        moved = (s * src) @ r_t.T + t_t
+        d, j = ref_tree.query(moved, k=1, distance_upper_bound=max_distance, workers=workers)
+        ok = np.isfinite(d)
+        if ok.sum() < 10 or normals.k < 3:
+            break
+        jj = j[ok]
+        m, n = moved[ok], normals(jj)
+        mu = m.mean(0)
+        mc = m - mu
+        r = ((m - ref[jj]) * n).sum(1)
+        a = np.concatenate([np.cross(mc, n), n, (n * mc).sum(1, keepdims=True)], axis=1)
+        h = a.T @ a
+        x = np.linalg.solve(h + (1e-6 * np.trace(h) / 7.0 + 1e-12) * np.eye(7), -a.T @ r)
+        rw, e = rotvec_to_matrix(x[:3]), float(np.exp(x[6]))
+        e = float(np.clip(s * e, *scale_range)) / s
+        s, r_t, t_t = s * e, rw @ r_t, e * rw @ (t_t - mu) + mu + x[3:6]
+        if np.linalg.norm(x[3:6]) < 1e-6 and np.linalg.norm(x[:3]) < 1e-7 and abs(x[6]) < 1e-7:
+            break
+    return s, make_transform(r_t, t_t)
 
 
 def fitness_rmse(src: F64, ref_tree: cKDTree, transform: F64, max_distance: float, workers: int = 1

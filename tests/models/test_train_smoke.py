@@ -47,3 +47,29 @@ def test_tiny_training_under_torchrun_ddp(tmp_path: Path) -> None:
     finally:
         import shutil
         shutil.rmtree(ROOT / "runs" / name, ignore_errors=True)
+
+
+def test_tiny_depth_training_runs_resumes_and_exports(tmp_path: Path) -> None:
+    """models.train_depth on a tiny net (2 rooms), resumed, then export/export_depth.py on its checkpoint."""
+    name = f"smoke-depth-{tmp_path.name}"
+    base = [sys.executable, "-m", "models.train_depth", "--tiny", "--name", name, "--rooms", "2", "--views", "2",
+            "--val-rooms", "2", "--batch", "2", "--ckpt-every", "2", "--val-every", "4", "--threads", "1",
+            "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "out")]
+    run = ROOT / "runs" / name
+    try:
+        subprocess.run(base + ["--steps", "2"], cwd=ROOT, check=True, capture_output=True, timeout=600)
+        subprocess.run(base + ["--steps", "4", "--resume", "--overwrite"], cwd=ROOT, check=True, capture_output=True,
+                       timeout=600)
+        import torch
+        ck_path = tmp_path / "out" / "diffreg-depth-tiny-0.0.0.pt"
+        ck = torch.load(ck_path, weights_only=False)
+        assert ck["step"] == 4 and "optimizer" not in ck and ck["config"]["variant"] == "mono_depth"
+        lines = [json.loads(x) for x in ck_path.with_suffix(".train-log.jsonl").read_text().splitlines()]
+        assert any("val" in x and "abs_rel" in x["val"] for x in lines)
+        subprocess.run([sys.executable, "export/export_depth.py", "--checkpoint", str(ck_path), "--out",
+                        str(tmp_path / "art")], cwd=ROOT, check=True, capture_output=True, timeout=600)
+        from service.pipeline.mono_depth import MonoDepthModel
+        assert MonoDepthModel.load(tmp_path / "art", threads=1).manifest.version == "0.0.0"
+    finally:
+        import shutil
+        shutil.rmtree(run, ignore_errors=True)

@@ -226,10 +226,11 @@ def test_http_rgbd_answer_shape(client, sample):
 
 
 def test_http_rgb_only_with_the_tiny_i2c_model(client, sample):
-    r = post(client, sample, depth=False, num_hypotheses=1, num_steps=2)
+    r = post(client, sample, depth=False, num_hypotheses=1, num_steps=2, rgb_route="matching")
     assert r.status_code == 200, r.text
     body = r.json()
     assert body["used_depth"] is False and body["model"]["name"] == "diffreg-i2c-tiny"
+    assert body["route"] == "matching" and "depth_scale_correction" not in body
     assert body["num_steps"] == 2 and body["num_superpoints"]["patches"] == 300
     assert np.asarray(body["transformation"]).shape == (4, 4)
     assert body["registered"] or body["status"] == "failed"            # a random model may find no pose
@@ -238,8 +239,10 @@ def test_http_rgb_only_with_the_tiny_i2c_model(client, sample):
 def test_models_and_readyz_list_image_to_cloud(client):
     ready = client.get("/readyz").json()
     assert ready["image_to_cloud"]["rgbd"]["available"] and ready["image_to_cloud"]["rgb"]["available"]
+    assert ready["image_to_cloud"]["rgb"]["routes"] == ["depth", "matching"]         # the default first
     m = client.get("/models").json()["image_to_cloud"]
-    assert m["rgb"]["variant"] == "i2c" and m["rgbd"]["model"]["name"] == "diffreg-pc2pc-tiny"
+    assert m["rgb"]["variant"] == "mono_depth" and m["rgbd"]["model"]["name"] == "diffreg-pc2pc-tiny"
+    assert set(m["rgb"]["routes"]) == {"depth", "matching"} and m["rgb"]["routes"]["matching"]["variant"] == "i2c"
     spec = client.get("/openapi.json").json()
     form = spec["paths"]["/register"]["post"]["requestBody"]["content"]["multipart/form-data"]["schema"]
     assert any("image" in s["properties"] for s in form["oneOf"])
@@ -298,9 +301,10 @@ def test_http_wrong_shapes_of_request(client, sample):
 
 
 def test_rgb_only_without_a_model_is_a_clear_422(sample):
-    for c in make_client(GOLDEN, min_points=10, ort_threads=1, i2c_model_dir="none"):
+    for c in make_client(GOLDEN, min_points=10, ort_threads=1, i2c_model_dir="none", depth_model_dir="none"):
         body = is_problem(post(c, sample, depth=False), 422)
         assert "depth" in body["detail"] and "DIFFREG_I2C_MODEL_DIR" in body["detail"]
+        assert "DIFFREG_DEPTH_MODEL_DIR" in body["detail"]
         assert c.get("/readyz").json()["image_to_cloud"]["rgb"]["available"] is False
         assert c.get("/models").json()["image_to_cloud"]["rgb"] is None
 
@@ -311,6 +315,7 @@ def test_jobs_run_image_to_cloud(client, sample):
     v = poll_job(client, j.headers["location"], attempts=400)
     assert v["status"] == "succeeded", v
     assert v["result"]["mode"] == "image_to_cloud" and v["result"]["used_depth"] is False
+    assert v["result"]["route"] == "depth"
 
 
 def test_broken_i2c_model_keeps_the_server_from_starting(tmp_path):
