@@ -58,7 +58,7 @@ export-i2c: install-dev           ## i2c checkpoint -> artifacts/diffreg-i2c-0.1
 	$(BIN)/python export/export_i2c.py --checkpoint models/checkpoints/diffreg-i2c-0.1.0.pt --out artifacts/diffreg-i2c-0.1.0
 
 train-depth: install-dev          ## mode=image_to_cloud RGB-only depth net: render 1,500 rooms x 4 views, train from scratch
-	$(BIN)/python -m models.train_depth --threads 1 --rooms 1500 --views 4 --steps 5000 --batch 12 --overwrite
+	$(BIN)/python -m models.train_depth --threads 2 --rooms 1500 --views 4 --steps 5000 --batch 12 --overwrite
 
 export-depth: install-dev         ## depth checkpoint -> artifacts/diffreg-depth-0.1.0
 	$(BIN)/python export/export_depth.py --checkpoint models/checkpoints/diffreg-depth-0.1.0.pt \

@@ -191,6 +191,11 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
         vals = [r["reproj_px"] for r in rows if r.get("reproj_px") is not None]
         out["median_reprojection_error_px"] = float(np.median(vals)) if vals else None
         out["median_num_inliers"] = float(np.median([r["num_inliers"] for r in rows]))
+    status = [(r["status"], bool(o)) for r, o in zip(rows, ok) if r.get("status")]
+    if status:                                                            # how far the status can be trusted
+        out["status_counts"] = {k: sum(1 for st, _ in status if st == k) for k in ("ok", "uncertain", "failed")}
+        out["right_when_ok"] = float(np.mean([o for st, o in status if st == "ok"])) \
+            if any(st == "ok" for st, _ in status) else None
     scales = [r["scale"] for r in rows if r.get("scale") is not None]
     if scales:                                                            # route depth: the scale fitted
         out["median_depth_scale_correction"] = float(np.median(scales))
@@ -253,7 +258,8 @@ def run_diffreg(client: Any, use_depth: bool, num_hypotheses: int | None, rgb_ro
         return {"T": np.asarray(body["transformation"]), "time_s": dt, "pipeline_s": body["timings_ms"]["total"] / 1e3,
                 "ir": pixel_inlier_ratio(rows, case), "reproj_px": body.get("reprojection_error_px"),
                 "num_inliers": body["num_inliers"], "registered": body["registered"],
-                "scale": body.get("depth_scale_correction"), "timings_ms": body["timings_ms"]}
+                "scale": body.get("depth_scale_correction"), "status": body.get("status"),
+                "timings_ms": body["timings_ms"]}
     return run
 
 

@@ -44,8 +44,8 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from service.errors import BadInput, ModelContractError
-from service.pipeline import (DEFAULT_HYPOTHESES, ESCALATE_HYPOTHESES, Progress, RegistrationPipeline, _input_index,
-                              prepare_checked)
+from service.pipeline import (DEFAULT_HYPOTHESES, ESCALATE_HYPOTHESES, Progress, RegistrationPipeline,
+                              RegistrationResult, _input_index, prepare_checked)
 from service.pipeline.ddim import DdimSchedule
 from service.pipeline.sampler import sample
 from service.pipeline.images import Intrinsics
@@ -68,7 +68,8 @@ BACKBONE_OUTPUTS = ("img_feats", "cloud_feats")
 DENOISER_INPUTS = ("x_t", "t", "img_feats", "cloud_feats", "img_pixels", "cloud_points_c")
 NOISE_KINDS = {"gaussian": "deformable", "deformable": "deformable", "rigid": "rigid"}   # -> ddim.initial_noise
 RGB_ROUTES = ("auto", "depth", "matching")
-LIFT = {"edge_log_jump": 0.05,          # drop a pixel whose log depth differs from a 4-neighbour's by more
+LIFT = {"coarse_scales": (1.0,),        # the lifted cloud is registered at each of these scales (best kept)
+        "edge_log_jump": 0.05,          # drop a pixel whose log depth differs from a 4-neighbour's by more
         "scale_range": (0.8, 1.25),     # metric scale correction searched by scale_icp (coarse pass)
         "icp_voxel": 0.05,              # m, lifted cloud grid for scale_icp
         "icp_gates": (0.1, 0.05),       # m, coarse then fine correspondence gate
@@ -401,16 +402,25 @@ class ImageToCloudPipeline:
         registration onto the cloud -> the result. ``mono``: the points are a predicted depth (route "depth"):
         their scale is corrected by ``pose.scale_icp`` after the registration."""
         h, w = image.shape[:2]
-        try:
-            r = self.rigid.register(pts, cloud, num_steps=num_steps, seed=seed, voxel_size=voxel_size,
-                                    refine=refine, num_hypotheses=num_hypotheses, progress=tick,
-                                    escalate_to=escalate_to)
-        except BadInput as e:                                              # name the upload it came from
-            if e.field == "source":
-                raise BadInput(e.detail.replace("source:", "depth (back-projected):", 1), field="depth") from None
-            if e.field == "target":
-                raise BadInput(e.detail.replace("target:", "cloud:", 1), field="cloud") from None
-            raise
+        coarse = tuple(LIFT["coarse_scales"]) if mono is not None else (1.0,)
+
+        def register(c: float) -> RegistrationResult:
+            try:
+                return self.rigid.register(pts * c, cloud, num_steps=num_steps, seed=seed, voxel_size=voxel_size,
+                                           refine=refine, num_hypotheses=num_hypotheses, progress=tick,
+                                           escalate_to=escalate_to if len(coarse) == 1 else None)
+            except BadInput as e:                                          # name the upload it came from
+                if e.field == "source":
+                    what, fld = ("depth (back-projected):", "depth") if mono is None else \
+                        ("image (its predicted depth, back-projected):", "image")
+                    raise BadInput(e.detail.replace("source:", what, 1), field=fld) from None
+                if e.field == "target":
+                    raise BadInput(e.detail.replace("target:", "cloud:", 1), field="cloud") from None
+                raise
+        # a monocular scale can be off by tens of percent, more than the rigid model's metric features forgive:
+        # try each coarse scale, keep the answer the rigid calibration trusts most (fitness without one)
+        tried = [(c, register(c)) for c in coarse]
+        c0, r = max(tried, key=lambda cr: (cr[1].confidence if cr[1].confidence is not None else cr[1].fitness))
         t1 = time.perf_counter()
         t_cam2c, scale = r.transformation, None
         if mono is not None:
@@ -418,13 +428,13 @@ class ImageToCloudPipeline:
             cfg = LIFT
             ref = voxel_downsample(cloud, float(r.voxel_size)).astype(np.float64)
             tree = cKDTree(ref)
-            src = voxel_downsample(pts, float(cfg["icp_voxel"])).astype(np.float64)
+            src = voxel_downsample(pts * c0, float(cfg["icp_voxel"])).astype(np.float64)
             lo, hi = cfg["scale_range"]
             g0, g1 = cfg["icp_gates"]
             s0, t_cam2c = scale_icp(src, tree, ref, t_cam2c, g0, cfg["icp_iterations"], scale_range=(lo, hi))
             s1, t_cam2c = scale_icp(src * s0, tree, ref, t_cam2c, g1, cfg["icp_iterations"],
                                     scale_range=(0.9, 1.1))
-            scale = s0 * s1
+            scale = c0 * s0 * s1
             ms["scale"] = round((time.perf_counter() - t1) * 1000.0, 2)
             t1 = time.perf_counter()
         t_c2cam = np.linalg.inv(t_cam2c)

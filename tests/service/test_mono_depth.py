@@ -174,3 +174,12 @@ def test_both_rgb_models_can_be_loaded_and_chosen(sample):
         b = post(c, sample, depth=False, num_hypotheses=1, num_steps=1, rgb_route="matching").json()
         assert (a["route"], b["route"]) == ("depth", "matching")
         assert (a["model"]["name"], b["model"]["name"]) == ("diffreg-depth-tiny", "diffreg-i2c-tiny")
+
+
+def test_small_images_are_lifted_at_the_model_pixel_count(pipeline, sample):
+    """A 16 x 16 crop is resized up to about the training pixel count (136 x 136), not lifted at 256 points."""
+    r = pipeline.register(sample.image[:16, :16], sample.cloud, Intrinsics(20.0, 20.0, 7.5, 7.5), num_hypotheses=1)
+    assert r.route == "depth" and r.image_size == (16, 16)
+    assert 1000 < r.num_depth_points <= 136 * 136
+    rows = r.correspondences
+    assert (rows[:, 0] > -0.5).all() and (rows[:, 0] < 15.5).all()     # pixels of the uploaded 16 x 16 image
