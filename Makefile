@@ -87,7 +87,9 @@ bench: install-dev                ## every benchmark, as the committed bench/res
 	$(BIN)/python bench/trust.py --threads 1 --pairs 150 --seed-offset 500 --out bench/results/trust-scenes500.json
 	$(BIN)/python bench/load.py --requests 1000
 	$(BIN)/python bench/nonrigid.py --pairs-per-split 60 --steps 1 20 --threads 2 --timing-runs 7
-	$(BIN)/python bench/image_to_cloud.py --threads 2
+	$(BIN)/python export/export_depth.py --checkpoint models/checkpoints/diffreg-depth-0.1.0.pt --out runs/diffreg-depth-0.1.0
+	$(BIN)/python bench/image_to_cloud.py --threads 2 --depth-model-dir runs/diffreg-depth-0.1.0
+	$(BIN)/python bench/i2c_lift_oracle.py --samples 20 --depth-model-dir runs/diffreg-depth-0.1.0
 	$(BIN)/python bench/icp_methods.py --threads 1
 	$(BIN)/python bench/icp_stop.py
 	$(BIN)/python bench/rgbd_hypotheses.py

@@ -63,8 +63,7 @@ class MonoDepthNet(nn.Module):
 
     def log_depth_half(self, image: torch.Tensor, rays: torch.Tensor) -> torch.Tensor:
         """Log-depth at half resolution (B, 1, H / 2, W / 2): what training supervises."""
-        rays_half = rays
-        x = torch.cat([(image - self.mean) / self.std, rays_half], dim=1)
+        x = torch.cat([(image - self.mean) / self.std, rays], dim=1)
         e1 = self.enc1(x)
         e2 = self.enc2(e1)
         e3 = self.context(self.enc3(e2))

@@ -66,7 +66,7 @@ def depth_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, gra
         gx = (es[..., :, 1:] - es[..., :, :-1]).abs() * ms[..., :, 1:] * ms[..., :, :-1]
         gy = (es[..., 1:, :] - es[..., :-1, :]).abs() * ms[..., 1:, :] * ms[..., :-1, :]
         lg = lg + (gx.sum() + gy.sum()) / ms.sum().clamp_min(1.0)
-    return l1 + grad_weight * lg, {"l1": float(l1), "grad": float(lg)}
+    return l1 + grad_weight * lg, {"l1": float(l1.detach()), "grad": float(lg.detach())}
 
 
 @torch.no_grad()
