@@ -183,3 +183,20 @@ def test_small_images_are_lifted_at_the_model_pixel_count(pipeline, sample):
     assert 1000 < r.num_depth_points <= 136 * 136
     rows = r.correspondences
     assert (rows[:, 0] > -0.5).all() and (rows[:, 0] < 15.5).all()     # pixels of the uploaded 16 x 16 image
+
+
+def test_several_coarse_scales_keep_the_most_trusted_answer(pipeline, sample, monkeypatch):
+    """LIFT["coarse_scales"]: the lifted cloud is registered at each scale, one answer is kept, and the scale
+    reported is the coarse one times the fitted correction."""
+    import service.pipeline.image_to_cloud as i2c
+    monkeypatch.setitem(i2c.LIFT, "coarse_scales", (0.5, 1.0))
+    calls = []
+    real = pipeline.rigid.register
+
+    def spy(src, *a, **kw):
+        calls.append((float(np.median(np.linalg.norm(src, axis=1))), kw.get("escalate_to")))
+        return real(src, *a, **kw)
+    monkeypatch.setattr(pipeline.rigid, "register", spy)
+    r = pipeline.register(sample.image, sample.cloud, _k(sample), num_hypotheses=1)
+    assert len(calls) == 2 and calls[0][0] == pytest.approx(0.5 * calls[1][0]) and calls[0][1] is None
+    assert r.route == "depth" and 0.5 * 0.8 * 0.9 - 1e-9 <= r.depth_scale_correction <= 1.25 * 1.1 + 1e-9
