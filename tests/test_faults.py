@@ -269,7 +269,7 @@ def test_manifest_hash_mismatch(tmp_path):
 
 
 @pytest.mark.parametrize("content,needle", [(None, "no manifest.json"), (b"{not json", "unreadable manifest"),
-                                            (b"[]", "lacks required key"), (b"{}", "lacks required key")])
+                                            (b"[]", "is not a JSON object"), (b"{}", "lacks required key")])
 def test_missing_or_corrupt_manifest(tmp_path, content, needle):
     d = copy_model(tmp_path)
     if content is None:
