@@ -263,6 +263,25 @@ class _LazyNormals:
         return self.normals[jj]
 
 
+def _plane_pairs(moved: F64, ref_tree: cKDTree, ref: F64, normals: _LazyNormals, max_distance: float,
+                 workers: int) -> tuple[F64, F64, F64] | None:
+    """Each moved source point's nearest target point within ``max_distance`` -> (source points, their
+    targets, the targets' normals), or None with fewer than 10 pairs (or too few target points for normals)."""
+    d, j = ref_tree.query(moved, k=1, distance_upper_bound=max_distance, workers=workers)
+    ok = np.isfinite(d)
+    if ok.sum() < 10 or normals.k < 3:
+        return None
+    jj = j[ok]
+    return moved[ok], ref[jj], normals(jj)
+
+
+def _damped_step(a: F64, r: F64) -> F64:
+    """Gauss-Newton step of the linearised residuals r + a x: the normal equations with a small ridge term, so a
+    direction the pairs do not constrain is damped, not moved."""
+    h = a.T @ a
+    return np.linalg.solve(h + (1e-6 * np.trace(h) / a.shape[1] + 1e-12) * np.eye(a.shape[1]), -a.T @ r)
+
+
 def icp_point_to_plane(src: F64, ref_tree: cKDTree, ref: F64, init: F64, max_distance: float, iterations: int,
                        normal_k: int = 10, workers: int = 1, tolerance: float = 0.0) -> F64:
     """Point-to-plane ICP from init (Chen & Medioni; what Open3D's TransformationEstimationPointToPlane does):
@@ -281,17 +300,11 @@ def icp_point_to_plane(src: F64, ref_tree: cKDTree, ref: F64, init: F64, max_dis
     transform = init.copy()
     normals = _LazyNormals(ref_tree, ref, normal_k, workers)
     for _ in range(iterations):
-        moved = apply_transform(transform, src)
-        d, j = ref_tree.query(moved, k=1, distance_upper_bound=max_distance, workers=workers)
-        ok = np.isfinite(d)
-        if ok.sum() < 10 or normals.k < 3:
+        pairs = _plane_pairs(apply_transform(transform, src), ref_tree, ref, normals, max_distance, workers)
+        if pairs is None:
             break
-        jj = j[ok]
-        p, n = moved[ok], normals(jj)
-        r = ((p - ref[jj]) * n).sum(1)
-        a = np.concatenate([np.cross(p, n), n], axis=1)                   # d r / d (w, t)
-        h = a.T @ a
-        x = np.linalg.solve(h + (1e-6 * np.trace(h) / 6.0 + 1e-12) * np.eye(6), -a.T @ r)
+        p, q, n = pairs
+        x = _damped_step(np.concatenate([np.cross(p, n), n], axis=1), ((p - q) * n).sum(1))   # d r / d (w, t)
         transform = make_transform(rotvec_to_matrix(x[:3]), x[3:]) @ transform
         if np.linalg.norm(x[3:]) < 1e-6 and np.linalg.norm(x[:3]) < 1e-7:
             break
@@ -333,19 +346,14 @@ def scale_icp(src: F64, ref_tree: cKDTree, ref: F64, init: F64, max_distance: fl
     s, r_t, t_t = 1.0, init[:3, :3].copy(), init[:3, 3].copy()
     normals = _LazyNormals(ref_tree, ref, normal_k, workers)
     for _ in range(iterations):
-        moved = (s * src) @ r_t.T + t_t
-        d, j = ref_tree.query(moved, k=1, distance_upper_bound=max_distance, workers=workers)
-        ok = np.isfinite(d)
-        if ok.sum() < 10 or normals.k < 3:
+        pairs = _plane_pairs((s * src) @ r_t.T + t_t, ref_tree, ref, normals, max_distance, workers)
+        if pairs is None:
             break
-        jj = j[ok]
-        m, n = moved[ok], normals(jj)
+        m, q, n = pairs
         mu = m.mean(0)
         mc = m - mu
-        r = ((m - ref[jj]) * n).sum(1)
-        a = np.concatenate([np.cross(mc, n), n, (n * mc).sum(1, keepdims=True)], axis=1)
-        h = a.T @ a
-        x = np.linalg.solve(h + (1e-6 * np.trace(h) / 7.0 + 1e-12) * np.eye(7), -a.T @ r)
+        x = _damped_step(np.concatenate([np.cross(mc, n), n, (n * mc).sum(1, keepdims=True)], axis=1),
+                         ((m - q) * n).sum(1))
         rw, e = rotvec_to_matrix(x[:3]), float(np.exp(x[6]))
         e = float(np.clip(s * e, *scale_range)) / s
         s, r_t, t_t = s * e, rw @ r_t, e * rw @ (t_t - mu) + mu + x[3:6]
