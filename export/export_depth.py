@@ -23,18 +23,15 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:                                              # `python export/export_depth.py`
     sys.path.insert(0, str(ROOT))
 
-import onnxruntime as ort  # noqa: E402
 import torch  # noqa: E402
 from torch import nn  # noqa: E402
 
-from export.export_onnx import (FORMAT_VERSION, OPSET, PARITY_ATOL, PARITY_RTOL, _add_metadata, _export,  # noqa: E402
-                                _io_spec, git_commit, publish, sha256)
+from export.export_onnx import (FORMAT_VERSION, OPSET, _add_metadata, _export, _io_spec, git_commit,  # noqa: E402
+                                parity_check, publish, sha256)
 from models.config import MonoDepthConfig, tiny_depth_config  # noqa: E402
 from models.depth import MonoDepthNet, ray_grid  # noqa: E402
 
@@ -64,20 +61,7 @@ def example_inputs(width: int, height: int, seed: int = 0) -> tuple[torch.Tensor
 
 def parity(module: nn.Module, path: Path) -> float:
     """Max abs torch-vs-ORT difference over PARITY_SIZES; raises outside export_onnx's tolerance."""
-    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    worst = 0.0
-    for w, h in PARITY_SIZES:
-        args = example_inputs(w, h, seed=w)
-        with torch.no_grad():
-            ref = module(*args)[0].numpy()
-        got = sess.run(None, {k: a.numpy() for k, a in zip(INPUTS, args)})[0]
-        if got.shape != ref.shape:
-            raise RuntimeError(f"{path.name}: shape {got.shape} != torch {ref.shape} at {w}x{h}")
-        diff = float(np.abs(ref - got).max())
-        worst = max(worst, diff)
-        if not np.allclose(got, ref, rtol=PARITY_RTOL, atol=PARITY_ATOL * max(1.0, float(np.abs(ref).max()))):
-            raise RuntimeError(f"{path.name}: torch vs ORT mismatch at {w}x{h}: max abs diff {diff:.3g}")
-    return worst
+    return parity_check(module, path, ((f"{w}x{h}", example_inputs(w, h, seed=w)) for w, h in PARITY_SIZES), INPUTS)
 
 
 def build_manifest(cfg: MonoDepthConfig, source: str, entries: dict[str, Any]) -> dict[str, Any]:

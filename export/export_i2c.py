@@ -29,18 +29,15 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:                                              # `python export/export_i2c.py`
     sys.path.insert(0, str(ROOT))
 
-import onnxruntime as ort  # noqa: E402
 import torch  # noqa: E402
 from torch import nn  # noqa: E402
 
-from export.export_onnx import (OPSET, PARITY_ATOL, PARITY_RTOL, _add_metadata, _export, _io_spec,  # noqa: E402
-                                build_manifest, parity, publish, run_cli, sha256)
+from export.export_onnx import (OPSET, _add_metadata, _export, _io_spec,  # noqa: E402
+                                build_manifest, parity, parity_check, publish, run_cli, sha256)
 from models.config import I2CConfig, tiny_i2c_config  # noqa: E402
 from models.data.i2c_dataset import patch_grid  # noqa: E402
 from models.i2c import DiffRegI2C  # noqa: E402
@@ -125,22 +122,8 @@ def denoiser_inputs(cfg: I2CConfig, num_patches: int, num_cloud: int, seed: int 
 def backbone_parity(module: nn.Module, path: Path, cfg: I2CConfig) -> float:
     """Max abs torch-vs-ORT difference of the backbone over BACKBONE_PARITY (two image sizes, P != M); raises
     outside the export_onnx tolerance."""
-    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    module.eval()
-    worst = 0.0
-    for (w, h), m in BACKBONE_PARITY:
-        args = backbone_inputs(cfg, w, h, m, seed=m)
-        with torch.no_grad():
-            ref = module(*args)
-        got = sess.run(None, {k: a.numpy() for k, a in zip(BACKBONE_INPUTS, args)})
-        for r, o in zip(ref, got):
-            if r.shape != o.shape:
-                raise RuntimeError(f"{path.name}: shape {o.shape} != torch {tuple(r.shape)} at {w}x{h}, M = {m}")
-            diff = float(np.abs(r.numpy() - o).max())
-            worst = max(worst, diff)
-            if not np.allclose(o, r.numpy(), rtol=PARITY_RTOL, atol=PARITY_ATOL * max(1.0, float(r.abs().max()))):
-                raise RuntimeError(f"{path.name}: torch vs ORT mismatch at {w}x{h}, M = {m}: max abs diff {diff:.3g}")
-    return worst
+    return parity_check(module, path, ((f"{w}x{h}, M = {m}", backbone_inputs(cfg, w, h, m, seed=m))
+                                       for (w, h), m in BACKBONE_PARITY), BACKBONE_INPUTS)
 
 
 def export(model: DiffRegI2C, cfg: I2CConfig, out: Path, source: str) -> dict[str, Any]:

@@ -20,7 +20,7 @@ import subprocess
 import sys
 import tempfile
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterable
 
 import numpy as np
 
@@ -97,22 +97,30 @@ def _io_spec(path: Path) -> dict[str, list[dict[str, Any]]]:
     return {"inputs": [one(v) for v in m.graph.input], "outputs": [one(v) for v in m.graph.output]}
 
 
-def parity(module: torch.nn.Module, path: Path, make_args: Any, names: tuple[str, ...]) -> float:
-    """Max abs torch-vs-ORT difference over PARITY_SIZES; raises if outside tolerance."""
+def parity_check(module: torch.nn.Module, path: Path, cases: Iterable[tuple[str, tuple[torch.Tensor, ...]]],
+                 names: tuple[str, ...]) -> float:
+    """Max abs torch-vs-ORT difference of the graph at ``path`` over ``cases`` ((label, inputs) pairs; the
+    module returns a tuple of outputs); raises on a shape mismatch or outside the tolerance, naming the case."""
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     module.eval()
     worst = 0.0
-    for n, m in PARITY_SIZES:
-        args = make_args(n, m)
+    for label, args in cases:
         with torch.no_grad():
             ref = module(*args)
         got = sess.run(None, {k: a.numpy() for k, a in zip(names, args)})
         for r, g in zip(ref, got):
+            if tuple(r.shape) != g.shape:
+                raise RuntimeError(f"{path.name}: shape {g.shape} != torch {tuple(r.shape)} at {label}")
             diff = float(np.abs(r.numpy() - g).max())
             worst = max(worst, diff)
             if not np.allclose(g, r.numpy(), rtol=PARITY_RTOL, atol=PARITY_ATOL * max(1.0, float(r.abs().max()))):
-                raise RuntimeError(f"{path.name}: torch vs ORT mismatch at (N, M) = ({n}, {m}): max abs diff {diff:.3g}")
+                raise RuntimeError(f"{path.name}: torch vs ORT mismatch at {label}: max abs diff {diff:.3g}")
     return worst
+
+
+def parity(module: torch.nn.Module, path: Path, make_args: Any, names: tuple[str, ...]) -> float:
+    """``parity_check`` over PARITY_SIZES: ``make_args(n, m)`` gives the inputs at (N, M)."""
+    return parity_check(module, path, ((f"(N, M) = ({n}, {m})", make_args(n, m)) for n, m in PARITY_SIZES), names)
 
 
 def build_manifest(cfg: Any, source: str, entries: dict[str, Any]) -> dict[str, Any]:
