@@ -87,3 +87,25 @@ def test_golden_depth_graph_is_the_seeded_tiny_export(tmp_path) -> None:
     outs = [ort.InferenceSession(str(d / "depth.onnx"), providers=["CPUExecutionProvider"])
             .run(None, {k: a.numpy() for k, a in zip(INPUTS, args)})[0] for d in (GOLDEN_DEPTH, tmp_path / "d")]
     np.testing.assert_allclose(outs[0], outs[1], rtol=1e-6, atol=1e-6)
+
+
+def test_parity_check_refuses_a_graph_that_disagrees(tiny) -> None:
+    """export_onnx.parity_check (shared by every exporter) raises on other numbers and on other shapes."""
+    import copy
+
+    from export.export_depth import DepthGraph
+    from export.export_onnx import parity_check
+    model, _, out, _ = tiny
+    other = copy.deepcopy(model)
+    with torch.no_grad():
+        other.head.bias += 0.1
+    cases = [("96x72", example_inputs(96, 72, seed=1))]
+    assert parity_check(DepthGraph(model), out / "depth.onnx", cases, INPUTS) < 1e-4
+    with pytest.raises(RuntimeError, match="mismatch at 96x72"):
+        parity_check(DepthGraph(other), out / "depth.onnx", cases, INPUTS)
+
+    class Cropped(torch.nn.Module):
+        def forward(self, image, rays):
+            return (DepthGraph(model)(image, rays)[0][..., :-8],)
+    with pytest.raises(RuntimeError, match="shape"):
+        parity_check(Cropped(), out / "depth.onnx", cases, INPUTS)
