@@ -183,6 +183,34 @@ def publish_checkpoint(last: Path, final: Path) -> None:
     print(f"wrote {final}")
 
 
+def optimizer_step(opt: torch.optim.Optimizer, loss: torch.Tensor, params: Any, clip: float = 1.0) -> None:
+    """One update of every trainer: zero the gradients, backward, clip their norm to ``clip``, step."""
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(params, clip)
+    opt.step()
+
+
+def update_ema(ema: dict[str, float], parts: dict[str, float]) -> None:
+    """The progress bar's and log's smoothed loss parts (0.98 old + 0.02 new), in place; a new part starts at
+    its value."""
+    for k, v in parts.items():
+        ema[k] = v if k not in ema else 0.98 * ema[k] + 0.02 * v
+
+
+def add_run_args(ap: argparse.ArgumentParser, cache_help: str) -> None:
+    """The options the image trainers (train_i2c, train_depth) share: checkpoints, resume, threads, the cache
+    and where the final checkpoint goes."""
+    ap.add_argument("--ckpt-every", type=int, default=250)
+    ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: all cores)")
+    ap.add_argument("--workers", type=int, default=1, help=f"processes {cache_help}")
+    ap.add_argument("--cache", type=Path, default=ROOT / "cache")
+    ap.add_argument("--out", type=Path, default=ROOT / "models" / "checkpoints", help="final checkpoint folder")
+    ap.add_argument("--overwrite", action="store_true", help="replace an existing final checkpoint in --out")
+    ap.add_argument("--tiny", action="store_true", help="tiny config (smoke tests)")
+
+
 def warmup_cosine_lr(step: int, lr: float, warmup: int, total: int) -> float:
     """Linear warm-up over ``warmup`` steps, then a cosine decay to ~0 at ``total`` (+ a 1e-5 floor)."""
     if step < warmup:
@@ -312,12 +340,8 @@ def main(argv: list[str] | None = None) -> None:
             pair = train.sample(rng)
         t = int(rng.integers(cfg.diffusion.num_train_timesteps))
         loss, parts = step_mod(pair_tensors(pair), t, g)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-        opt.step()
-        for k, v in parts.items():
-            ema[k] = v if k not in ema else 0.98 * ema[k] + 0.02 * v
+        optimizer_step(opt, loss, model.parameters())
+        update_ema(ema, parts)
         if rank != 0:
             continue
         bar.set_postfix({k: f"{v:.4f}" for k, v in ema.items()})

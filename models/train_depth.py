@@ -34,7 +34,8 @@ from models.config import MonoDepthConfig, tiny_depth_config
 from models.data.mono_dataset import MonoSampler, build_cache
 from models.data.rgbd import TRAIN_SEEDS, intrinsics
 from models.depth import MonoDepthNet, ray_grid
-from models.train import final_checkpoint, publish_checkpoint, save_checkpoint, warmup_cosine_lr
+from models.train import (add_run_args, final_checkpoint, optimizer_step, publish_checkpoint, save_checkpoint,
+                          update_ema, warmup_cosine_lr)
 
 ROOT = Path(__file__).resolve().parents[1]
 VAL_SEEDS = range(95_000, 95_000 + 200)
@@ -97,15 +98,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--grad-weight", type=float, default=0.5)
     ap.add_argument("--val-rooms", type=int, default=100)
     ap.add_argument("--val-every", type=int, default=1000)
-    ap.add_argument("--ckpt-every", type=int, default=250)
-    ap.add_argument("--resume", action="store_true")
     ap.add_argument("--version", default=None, help="model version written into the checkpoint's config")
-    ap.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: all cores)")
-    ap.add_argument("--workers", type=int, default=1, help="processes rendering the cache")
-    ap.add_argument("--cache", type=Path, default=ROOT / "cache")
-    ap.add_argument("--out", type=Path, default=ROOT / "models" / "checkpoints", help="final checkpoint folder")
-    ap.add_argument("--overwrite", action="store_true", help="replace an existing final checkpoint in --out")
-    ap.add_argument("--tiny", action="store_true", help="tiny config (smoke tests)")
+    add_run_args(ap, "rendering the cache")
     args = ap.parse_args(argv)
 
     torch.set_num_threads(args.threads or (os.cpu_count() or 1))
@@ -152,12 +146,8 @@ def main(argv: list[str] | None = None) -> None:
         target, mask = half_log_target(torch.from_numpy(d))
         pred = model.log_depth_half(torch.from_numpy(x), rays.expand(len(x), -1, -1, -1))
         loss, parts = depth_loss(pred, target, mask, args.grad_weight)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-        opt.step()
-        for key, v in parts.items():
-            ema[key] = v if key not in ema else 0.98 * ema[key] + 0.02 * v
+        optimizer_step(opt, loss, model.parameters())
+        update_ema(ema, parts)
         bar.set_postfix({key: f"{v:.3f}" for key, v in ema.items()}, refresh=False)
         if (step + 1) % 50 == 0:
             log.write(json.dumps({"step": step + 1, "lr": lr, "elapsed_s": time.time() - t0, **ema}) + "\n")

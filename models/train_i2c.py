@@ -50,8 +50,8 @@ from models.i2c import DiffRegI2C, image_tensor
 from models.losses import matching_nce
 from models.schedule import alpha_bar_schedule, inference_timesteps
 from models.sinkhorn import sinkhorn_plan
-from models.train import final_checkpoint, load_model as load_variant, publish_checkpoint, save_checkpoint, \
-    warmup_cosine_lr  # shared with the 3-D variants
+from models.train import add_run_args, final_checkpoint, load_model as load_variant, optimizer_step, \
+    publish_checkpoint, save_checkpoint, update_ema, warmup_cosine_lr  # shared with the 3-D variants
 from service.pipeline.pose import extract_correspondences, rotation_error_deg
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -398,17 +398,10 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--aux-weight", type=float, default=1.0, help="weight of the depth / shape auxiliary loss")
     ap.add_argument("--val-every", type=int, default=1500)
     ap.add_argument("--val-samples", type=int, default=20)
-    ap.add_argument("--ckpt-every", type=int, default=250)
-    ap.add_argument("--resume", action="store_true")
     ap.add_argument("--init", default=str(PC2PC), help="pc2pc or i2c checkpoint, or 'none'")
     ap.add_argument("--train-points", action="store_true",
                     help="also train the warm-started point encoder and geometric embedding (about 2x slower)")
-    ap.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: all cores)")
-    ap.add_argument("--workers", type=int, default=1, help="processes building the sample cache")
-    ap.add_argument("--cache", type=Path, default=ROOT / "cache")
-    ap.add_argument("--out", type=Path, default=ROOT / "models" / "checkpoints", help="final checkpoint folder")
-    ap.add_argument("--overwrite", action="store_true", help="replace an existing final checkpoint in --out")
-    ap.add_argument("--tiny", action="store_true", help="tiny config (smoke tests)")
+    add_run_args(ap, "building the sample cache")
     args = ap.parse_args(argv)
 
     torch.set_num_threads(args.threads or (os.cpu_count() or 1))
@@ -465,12 +458,8 @@ def main(argv: list[str] | None = None) -> None:
         s = train.sample(rng)
         t = int(rng.integers(cfg.diffusion.num_train_timesteps))
         loss, parts = step_mod(sample_tensors(s), t, g)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_([p for p in model.parameters() if p.requires_grad], 1.0)
-        opt.step()
-        for k, v in parts.items():
-            ema[k] = v if k not in ema else 0.98 * ema[k] + 0.02 * v
+        optimizer_step(opt, loss, [p for p in model.parameters() if p.requires_grad])
+        update_ema(ema, parts)
         bar.set_postfix({k: f"{v:.3f}" for k, v in ema.items()}, refresh=False)
         if (step + 1) % 50 == 0:
             log.write(json.dumps({"step": step + 1, "lr": lr_at(step), "elapsed_s": time.time() - t0, **ema}) + "\n")
