@@ -423,6 +423,7 @@ class ImageToCloudPipeline:
         c0, r = max(tried, key=lambda cr: (cr[1].confidence if cr[1].confidence is not None else cr[1].fitness))
         t1 = time.perf_counter()
         t_cam2c, scale = r.transformation, None
+        fitness, rmse = r.fitness, r.inlier_rmse
         if mono is not None:
             tick("scale", 0, 1)
             cfg = LIFT
@@ -435,6 +436,10 @@ class ImageToCloudPipeline:
             s1, t_cam2c = scale_icp(src * s0, tree, ref, t_cam2c, g1, cfg["icp_iterations"],
                                     scale_range=(0.9, 1.1))
             scale = c0 * s0 * s1
+            # the rigid answer's fitness was of the unscaled cloud: re-measure the rescaled one as the rigid mode
+            # does (both clouds on its fine grid, within 2 x voxel_size), on the tree built above
+            vs = float(r.voxel_size)
+            fitness, rmse = fitness_rmse(voxel_downsample(pts * scale, vs).astype(np.float64), tree, t_cam2c, 2.0 * vs)
             ms["scale"] = round((time.perf_counter() - t1) * 1000.0, 2)
             t1 = time.perf_counter()
         t_c2cam = np.linalg.inv(t_cam2c)
@@ -446,9 +451,6 @@ class ImageToCloudPipeline:
         ms.update({key: v for key, v in r.timings_ms.items() if key != "total"})
         ms["correspondences"] = round((time.perf_counter() - t1) * 1000.0, 2)
         ms["total"] = round((time.perf_counter() - t0) * 1000.0, 2)     # wall time ("chains" overlap)
-        fitness, rmse = r.fitness, r.inlier_rmse
-        if scale is not None:      # the rigid answer's fitness was of the unscaled cloud: re-measure
-            fitness, rmse = fitness_rmse(pts * scale, cKDTree(cloud), t_cam2c, 2.0 * float(r.voxel_size))
         return ImageToCloudResult(
             transformation=t_c2cam, used_depth=mono is None, registered=True, correspondences=rows,
             num_inliers=n_in, inlier_threshold_px=thr, reprojection_error_px=med, num_steps=r.num_steps, seed=seed,
