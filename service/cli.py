@@ -2,7 +2,14 @@
 
     diffreg register scan_a.ply scan_b.ply --out result.json
     diffreg register a.pcd b.pcd --hypotheses 5 --num-steps 10 --seed 1
+    diffreg register deform_src.ply deform_ref.ply --mode nonrigid --out flow.json
+    diffreg register rgb.png cloud.ply --mode image_to_cloud --intrinsics '{"fx": 525, "fy": 525, "cx": 320, "cy": 240}' \
+        --depth depth.png --depth-scale 1000        # camera pose of the image in the cloud (T_cloud_to_camera)
     diffreg models                                   # the loaded model's manifest metadata
+
+With ``--mode image_to_cloud`` SOURCE is the image (PNG / JPEG) and TARGET the cloud; ``--model-dir`` is the rigid
+model that registers the back-projected depth, the RGB-only models come from DIFFREG_I2C_MODEL_DIR /
+DIFFREG_DEPTH_MODEL_DIR as for the server. Coordinates are metres.
 
 The JSON written is the same document POST /register answers. Exit status: 0 ok, 2 bad input (the message
 says why), 3 the model folder is unusable.
@@ -19,16 +26,63 @@ from typing import Any
 from service.errors import DiffRegError, ModelContractError
 from service.settings import Settings
 
-MODES = ("rigid", "nonrigid")
+MODES = ("rigid", "nonrigid", "image_to_cloud")
 
 
 def _load(model_dir: str | None, threads: int | None, mode: str = "rigid") -> Any:
     from service.pipeline import RegistrationPipeline
+    from service.pipeline.image_to_cloud import ImageToCloudPipeline
     from service.pipeline.nonrigid import NonRigidPipeline
     s = Settings()
     if mode == "nonrigid":
         return NonRigidPipeline.load(Path(model_dir) if model_dir else s.nonrigid_model_dir, threads or s.ort_threads)
-    return RegistrationPipeline.load(Path(model_dir) if model_dir else s.model_dir, threads or s.ort_threads)
+    rigid = RegistrationPipeline.load(Path(model_dir) if model_dir else s.model_dir, threads or s.ort_threads)
+    if mode == "image_to_cloud":
+        return ImageToCloudPipeline.load(rigid, s.i2c_model_dir, threads or s.ort_threads, s.depth_model_dir)
+    return rigid
+
+
+def _read(name: str, path: str | None) -> bytes | None:
+    if path is None:
+        return None
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"{name}: no such file {path}")
+    return p.read_bytes()
+
+
+def _image_to_cloud(args: argparse.Namespace, s: Settings, progress: Any, rid: str) -> dict[str, Any]:
+    """SOURCE = image, TARGET = cloud: decoded and checked as POST /register does, then the same pipeline."""
+    from pydantic import ValidationError
+
+    from service.errors import BadInput
+    from service.pipeline.parse import check_geometry
+    from service.routes import _validation_detail, decode_i2c
+    from service.schemas import RegisterOptions, image_to_cloud_response
+    if args.intrinsics is None:
+        raise BadInput("--mode image_to_cloud needs --intrinsics '{\"fx\": .., \"fy\": .., \"cx\": .., \"cy\": ..}'",
+                       field="intrinsics")
+    try:
+        opts = RegisterOptions.model_validate({
+            "mode": "image_to_cloud", "intrinsics": json.loads(args.intrinsics), "depth_scale": args.depth_scale,
+            "rgb_route": args.rgb_route, "num_steps": args.num_steps, "seed": args.seed,
+            "voxel_size": args.voxel_size, "refine": not args.no_refine, "num_hypotheses": args.hypotheses})
+    except json.JSONDecodeError as e:
+        raise BadInput(f"--intrinsics is not JSON: {e}", field="intrinsics") from None
+    except ValidationError as e:
+        raise BadInput(_validation_detail(e)) from None
+    if args.return_steps:
+        raise BadInput("--return-steps: not available with mode=image_to_cloud", field="return_steps")
+    image, cloud = _read("image", args.source), _read("cloud", args.target)
+    inp = decode_i2c(image, _read("depth", args.depth), cloud, Path(args.target).name, opts, s,  # type: ignore[arg-type]
+                     {"max_points": s.max_points, "min_points": s.min_points})
+    check_geometry(inp.cloud, "cloud")
+    pipe = _load(args.model_dir, args.threads, "image_to_cloud")
+    r = pipe.register(inp.image, inp.cloud, inp.intrinsics, inp.depth,
+                      1000.0 if opts.depth_scale is None else opts.depth_scale, num_steps=opts.num_steps,
+                      seed=opts.seed, num_hypotheses=opts.num_hypotheses or s.default_hypotheses, refine=opts.refine,
+                      voxel_size=opts.voxel_size, progress=progress, rgb_route=opts.rgb_route)
+    return image_to_cloud_response(r, rid, inp.warnings)
 
 
 def cmd_register(args: argparse.Namespace) -> int:
@@ -38,13 +92,6 @@ def cmd_register(args: argparse.Namespace) -> int:
     from service.schemas import nonrigid_response, register_response
 
     s = Settings()
-    clouds = []
-    for name, path in (("source", args.source), ("target", args.target)):
-        p = Path(path)
-        if not p.is_file():
-            raise FileNotFoundError(f"{name}: no such file {path}")
-        clouds.append(parse_cloud(p.read_bytes(), p.name, field=name, max_points=s.max_points, min_points=s.min_points))
-    pipe = _load(args.model_dir, args.threads, args.mode)
     bar = tqdm(total=1, desc="register", unit="step", disable=args.quiet, file=sys.stderr, dynamic_ncols=True)
 
     def progress(stage: str, done: int, total: int) -> None:
@@ -54,13 +101,20 @@ def cmd_register(args: argparse.Namespace) -> int:
         bar.set_postfix_str(stage)
         bar.refresh()
 
-    model = {"name": pipe.manifest.model_name, "version": pipe.manifest.version}
     rid = f"cli-{uuid.uuid4().hex[:12]}"
     try:
+        if args.mode == "image_to_cloud":
+            doc = _image_to_cloud(args, s, progress, rid)
+        else:
+            clouds = [parse_cloud(_read(name, path), Path(path).name, field=name,  # type: ignore[arg-type]
+                                  max_points=s.max_points, min_points=s.min_points)
+                      for name, path in (("source", args.source), ("target", args.target))]
+            pipe = _load(args.model_dir, args.threads, args.mode)
+            model = {"name": pipe.manifest.model_name, "version": pipe.manifest.version}
         if args.mode == "nonrigid":
             result = pipe.register(clouds[0], clouds[1], num_steps=args.num_steps, seed=args.seed, progress=progress)
             doc = nonrigid_response(result, model, rid)
-        else:
+        elif args.mode == "rigid":
             result = pipe.register(clouds[0], clouds[1], num_steps=args.num_steps, seed=args.seed,
                                    voxel_size=args.voxel_size, refine=not args.no_refine,
                                    num_hypotheses=args.hypotheses or s.default_hypotheses, progress=progress)
@@ -71,8 +125,11 @@ def cmd_register(args: argparse.Namespace) -> int:
     if args.out:
         Path(args.out).write_text(text + "\n")
         t = doc["transformation"]
-        quality = (f"fitness {doc['fitness']:.3f}, ambiguity {doc['ambiguity']:.2f}" if args.mode == "rigid" else
-                   f"{doc['num_correspondences']} correspondences, flow supported {doc['flow_supported_ratio']:.2f}")
+        quality = {"rigid": lambda: f"fitness {doc['fitness']:.3f}, ambiguity {doc['ambiguity']:.2f}",
+                   "nonrigid": lambda: f"{doc['num_correspondences']} correspondences, flow supported "
+                                       f"{doc['flow_supported_ratio']:.2f}",
+                   "image_to_cloud": lambda: f"route {doc['route']}, {doc['num_inliers']} inliers, registered "
+                                             f"{doc['registered']}"}[args.mode]()
         print(f"wrote {args.out}: {quality}, "
               f"{doc['timings_ms']['total']:.0f} ms; transformation rows:", file=sys.stderr)
         for row in t:
@@ -104,6 +161,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-refine", action="store_true", help="skip ICP")
     r.add_argument("--return-steps", action="store_true", help="include the pose at every DDIM step")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
+    r.add_argument("--intrinsics", help="mode image_to_cloud: JSON {fx, fy, cx, cy} of the image, pixels")
+    r.add_argument("--depth", help="mode image_to_cloud: 16-bit depth PNG registered to the image")
+    r.add_argument("--depth-scale", type=float, help="mode image_to_cloud: depth value / scale = metres (1000)")
+    r.add_argument("--rgb-route", default="auto", help="mode image_to_cloud without --depth: auto, depth, matching")
     r.set_defaults(fn=cmd_register)
     m = sub.add_parser("models", help="print the model's manifest metadata")
     m.set_defaults(fn=cmd_models)

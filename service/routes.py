@@ -156,7 +156,7 @@ class ImageToCloudInputs:
 _I2C_FILES = ("image", "cloud", "depth")
 
 
-def _decode_i2c(image: bytes, depth: bytes | None, cloud: bytes, cloud_name: str | None, opts: RegisterOptions,
+def decode_i2c(image: bytes, depth: bytes | None, cloud: bytes, cloud_name: str | None, opts: RegisterOptions,
                 settings: Settings, limits: dict[str, int]) -> ImageToCloudInputs:
     """Decode and cross-check the uploads of an image-to-cloud request (worker thread: decoding takes a while)."""
     img, notes = decode_image(image, field="image", max_pixels=settings.max_image_pixels)
@@ -189,7 +189,7 @@ async def _parse_i2c_form(files: dict[str, UploadFile], fields: dict[str, Any], 
     except ValidationError as e:
         raise BadInput(_validation_detail(e)) from None
     data = {name: await files[name].read() for name in files}
-    return await run_in_threadpool(_decode_i2c, data["image"], data.get("depth"), data["cloud"],
+    return await run_in_threadpool(decode_i2c, data["image"], data.get("depth"), data["cloud"],
                                    files["cloud"].filename, opts, settings, limits)
 
 

@@ -63,3 +63,60 @@ def test_cli_entry_point_runs_as_module(golden_dir):
                        capture_output=True, text=True, cwd=ROOT, timeout=60)
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["model_name"] == "diffreg-pc2pc-tiny"
+
+
+# ------------------------------------------------------------------ --mode image_to_cloud (SOURCE image, TARGET cloud)
+
+def _i2c_files(tmp_path):
+    from models.data.rgbd import TEST_SEEDS, make_rgbd_sample
+    from tests.service.test_image_to_cloud import intrinsics_of, png
+    s = make_rgbd_sample(TEST_SEEDS[0], 160, 120)
+    (tmp_path / "rgb.png").write_bytes(png(s.image))
+    (tmp_path / "depth.png").write_bytes(png(s.depth))
+    (tmp_path / "cloud.ply").write_bytes(ply_bytes(s.cloud))
+    return s, intrinsics_of(s)
+
+
+def test_cli_image_to_cloud_rgbd_matches_the_http_answer(tmp_path, golden_dir, capsys, monkeypatch):
+    from tests.conftest import make_client
+    from tests.service.test_image_to_cloud import post
+    monkeypatch.setenv("DIFFREG_I2C_MODEL_DIR", "none")
+    monkeypatch.setenv("DIFFREG_DEPTH_MODEL_DIR", "none")
+    s, k = _i2c_files(tmp_path)
+    out = tmp_path / "pose.json"
+    rc = main(["--model-dir", str(golden_dir), "--threads", "1", "register", str(tmp_path / "rgb.png"),
+               str(tmp_path / "cloud.ply"), "--mode", "image_to_cloud", "--intrinsics", k, "--depth",
+               str(tmp_path / "depth.png"), "--depth-scale", "1000", "--hypotheses", "1", "--out", str(out)])
+    assert rc == 0, capsys.readouterr().err
+    doc = json.loads(out.read_text())
+    assert doc["mode"] == "image_to_cloud" and doc["used_depth"] is True and doc["route"] == "rgbd"
+    assert "route rgbd" in capsys.readouterr().err
+    clients = make_client(golden_dir, min_points=10, ort_threads=1)
+    try:
+        body = post(next(clients), s, num_hypotheses=1).json()
+    finally:
+        clients.close()
+    np.testing.assert_allclose(doc["transformation"], body["transformation"], atol=1e-9)
+
+
+def test_cli_image_to_cloud_bad_input_exit_2(tmp_path, golden_dir, capsys, monkeypatch):
+    monkeypatch.setenv("DIFFREG_I2C_MODEL_DIR", "none")
+    monkeypatch.setenv("DIFFREG_DEPTH_MODEL_DIR", "none")
+    _, k = _i2c_files(tmp_path)
+    base = ["--model-dir", str(golden_dir), "register", str(tmp_path / "rgb.png"), str(tmp_path / "cloud.ply"),
+            "--mode", "image_to_cloud", "--quiet"]
+    cases = [([], "intrinsics"),                                            # no --intrinsics
+             (["--intrinsics", "{fx: 1"], "not JSON"),
+             (["--intrinsics", '{"fx": 100}'], "intrinsics"),               # fy, cx, cy missing
+             (["--intrinsics", k, "--depth", str(tmp_path / "nope.png")], "depth: no such file"),
+             (["--intrinsics", k, "--depth", str(tmp_path / "cloud.ply")], "depth"),   # not a PNG
+             (["--intrinsics", k, "--depth-scale", "-1"], "depth_scale"),
+             (["--intrinsics", k, "--return-steps"], "--return-steps"),
+             (["--intrinsics", k], "depth")]                                # RGB only, this server has no RGB model
+    for extra, msg in cases:
+        assert main(base + extra) == 2, extra
+        err = capsys.readouterr().err
+        assert msg in err and "Traceback" not in err, (extra, err)
+    (tmp_path / "rgb.png").write_bytes(b"not an image")
+    assert main(base + ["--intrinsics", k]) == 2
+    assert "image" in capsys.readouterr().err
