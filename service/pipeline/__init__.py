@@ -24,7 +24,7 @@ from service.pipeline.pose import (ICP_METHODS, extract_correspondences, fitness
                                    make_transform, ransac_rigid, refine_icp)
 from service.pipeline.parse import estimate_spacing
 from service.pipeline.preprocess import CloudInputs, prepare_cloud
-from service.pipeline.sampler import sample
+from service.pipeline.sampler import SampleResult, sample
 from service.pipeline.trust import Calibration, Descriptors, trust_features
 
 MIN_SUPERPOINTS = 16
@@ -35,6 +35,21 @@ ICP_TOLERANCE_VOXELS = 0.004  # ICP stops when a step moves no point by 0.4 % of
 MIN_RANSAC_PER_CHAIN = 5000
 DEFAULT_HYPOTHESES = 3        # K: 18/20 -> 20/20 random motions of the real pair (README)
 ESCALATE_HYPOTHESES = 8       # K after escalation: when the best of the first K is not "ok" (README, Hypotheses)
+ONE_SHOT_CHAIN = 1000         # chain index of the one-shot hypothesis (no DDIM chain has it)
+ONE_SHOT_TEMPERATURE = 0.02   # dual-softmax temperature of the one-shot plan (cosine similarities)
+
+
+def one_shot_plan(src_feats: NDArray[np.floating], ref_feats: NDArray[np.floating], temperature: float
+                  ) -> NDArray[np.float32]:
+    """The backbone's features matched in one shot, without the denoiser: dual softmax of the cosine
+    similarities, (N, d), (M, d) -> (N, M) plan (the coarse matching of GeoTransformer / Lepard)."""
+    a = np.asarray(src_feats, np.float64)
+    b = np.asarray(ref_feats, np.float64)
+    a = a / (np.linalg.norm(a, axis=1, keepdims=True) + 1e-9)
+    b = b / (np.linalg.norm(b, axis=1, keepdims=True) + 1e-9)
+    s = a @ b.T / temperature
+    e = np.exp(s - s.max())
+    return ((e / e.sum(1, keepdims=True)) * (e / e.sum(0, keepdims=True))).astype(np.float32)
 
 
 @dataclass(frozen=True)
@@ -180,6 +195,9 @@ class RegistrationPipeline:
         # the K DDIM chains run side by side, one per core, each denoiser call on threads // workers cores
         self.chain_workers = max(1, min(self.threads, DEFAULT_HYPOTHESES))
         self.confidence_ranking = True     # False: by fitness alone, the earlier ranking (bench/escalation.py)
+        # bench/one_shot.py: "pooled" = the backbone's one-shot plan competes as one more hypothesis, "only" = it
+        # is the only one (no DDIM chain); None = the service (DDIM chains only)
+        self.one_shot: str | None = None
         method = icp_method(self.config.get("pose", {}))
         if method not in ICP_METHODS:
             raise ModelContractError(f"manifest pose.icp_method {method!r}: this service knows {list(ICP_METHODS)}")
@@ -261,11 +279,15 @@ class RegistrationPipeline:
 
         def run_chain(k: int) -> tuple[Hypothesis, float, float]:
             """One DDIM chain from x_T seeded by (seed, k) -> its pose hypothesis, denoise ms, pose ms.
-            Deterministic in k alone, so chains may run side by side (the answer does not depend on it)."""
+            Deterministic in k alone, so chains may run side by side (the answer does not depend on it).
+            k = ONE_SHOT_CHAIN: the backbone's own one-shot plan instead of a DDIM chain (``one_shot_plan``)."""
             tick("denoise", steps_done[0], total_steps)
             t0 = time.perf_counter()
-            res = sample(self.denoiser, schedule, feats, n_sp, np.random.default_rng([seed, k]),
-                         float(cfg["matching"]["noise_scale"]), on_step)
+            if k == ONE_SHOT_CHAIN:
+                res = SampleResult(one_shot_plan(bb["src_feats"], bb["ref_feats"], ONE_SHOT_TEMPERATURE), [])
+            else:
+                res = sample(self.denoiser, schedule, feats, n_sp, np.random.default_rng([seed, k]),
+                             float(cfg["matching"]["noise_scale"]), on_step)
             t1 = time.perf_counter()
             corr = extract_correspondences(res.x0_pred, float(pose_cfg["min_confidence"]))
             s_pts = src.points_c[corr[:, 0].astype(np.int64)].astype(np.float64)
@@ -279,8 +301,10 @@ class RegistrationPipeline:
                              float(res.x0_pred.sum()) / max(1, min(res.x0_pred.shape)))
             return hyp, (t1 - t0) * 1000.0, (time.perf_counter() - t1) * 1000.0
 
+        first = [ONE_SHOT_CHAIN] if self.one_shot == "only" else \
+            list(range(k_hyp)) + ([ONE_SHOT_CHAIN] if self.one_shot == "pooled" else [])
         with timer("chains"):
-            outs = _map(run_chain, range(k_hyp), min(self.chain_workers, k_hyp))
+            outs = _map(run_chain, first, min(self.chain_workers, len(first)))
         hyps: list[Hypothesis] = [o[0] for o in outs]
         k_final = max(k_hyp, int(escalate_to or 0))
         while True:                    # once, or twice when the answer of the first K chains is not "ok"

@@ -18,7 +18,8 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from service.pipeline import Progress, _fine_index, _Timer, _uploaded_index, backbone_feed, prepare_checked
+from service.pipeline import (ONE_SHOT_TEMPERATURE, Progress, _fine_index, _Timer, _uploaded_index, backbone_feed,
+                              one_shot_plan, prepare_checked)
 from service.pipeline.ddim import DdimSchedule
 from service.pipeline.manifest import ModelManifest
 from service.pipeline.pose import (apply_transform, batched_kabsch, extract_correspondences, make_transform,
@@ -140,6 +141,7 @@ class NonRigidPipeline:
         self.flow_cfg = {**FLOW_DEFAULTS, **self.config.get("flow", {})}
         self.backbone = manifest.open_graph("backbone", threads)
         self.denoiser = manifest.open_graph("denoiser", threads)
+        self.one_shot = False        # True: the backbone's one-shot plan instead of the DDIM loop (bench/one_shot.py)
 
     @classmethod
     def load(cls, model_dir: Path | str, threads: int = 2) -> "NonRigidPipeline":
@@ -151,6 +153,8 @@ class NonRigidPipeline:
         tick("backbone", 0, 1)
         with timer("backbone"):
             bb = self.backbone.run(**backbone_feed(src, ref))
+        if self.one_shot:
+            return one_shot_plan(bb["src_feats"], bb["ref_feats"], ONE_SHOT_TEMPERATURE), 0
         schedule = DdimSchedule.from_manifest(self.manifest.data["schedule"], num_steps)
         feats = {"src_feats": bb["src_feats"], "ref_feats": bb["ref_feats"],
                  "src_points_c": src.points_c, "ref_points_c": ref.points_c}

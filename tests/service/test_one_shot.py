@@ -1,0 +1,43 @@
+"""The one-shot plan of bench/one_shot.py (the denoiser ablation): NumPy unit and the pipelines' switches."""
+from __future__ import annotations
+
+import numpy as np
+
+from service.pipeline import ONE_SHOT_CHAIN, RegistrationPipeline, one_shot_plan
+from service.pipeline.nonrigid import NonRigidPipeline
+from tests.conftest import GOLDEN, GOLDEN_NONRIGID
+
+
+def test_one_shot_plan_is_a_dual_softmax_of_cosines(rng):
+    a = rng.normal(size=(20, 8))
+    perm = rng.permutation(20)
+    b = 3.0 * a[perm]                                  # scaled copies: cosine similarity ignores the norm
+    p = one_shot_plan(a, b, 0.02)
+    assert p.shape == (20, 20) and p.dtype == np.float32 and (p >= 0).all() and (p <= 1 + 1e-6).all()
+    assert (p.argmax(1) == np.argsort(perm)).all()     # each row's maximum is its own copy
+    hot = one_shot_plan(a, b, 1.0)                     # a higher temperature: a flatter plan
+    assert hot.max() < p.max()
+
+
+def test_rigid_switch_adds_or_replaces_the_chains():
+    case = np.load(GOLDEN / "case_000.npz")
+    pipe = RegistrationPipeline.load(GOLDEN, threads=1)
+    served = pipe.register(case["src"], case["ref"], num_hypotheses=2, escalate_to=None)
+    pipe.one_shot = "pooled"
+    pooled = pipe.register(case["src"], case["ref"], num_hypotheses=2, escalate_to=None)
+    pipe.one_shot = "only"
+    only = pipe.register(case["src"], case["ref"], num_hypotheses=1, escalate_to=None)
+    assert sorted(h.chain for h in served.hypotheses) == [0, 1]
+    assert sorted(h.chain for h in pooled.hypotheses) == [0, 1, ONE_SHOT_CHAIN]
+    assert [h.chain for h in only.hypotheses] == [ONE_SHOT_CHAIN] and only.step_transformations == []
+    assert only.timings_ms["denoise"] < served.timings_ms["denoise"]
+
+
+def test_nonrigid_switch_skips_the_denoiser():
+    rng = np.random.default_rng(0)
+    src = rng.uniform(-0.3, 0.3, (3000, 3))
+    ref = src + 0.01
+    pipe = NonRigidPipeline.load(GOLDEN_NONRIGID, threads=1)
+    pipe.one_shot = True
+    r = pipe.register(src, ref, match_threshold=0.0)
+    assert r.num_steps == 0 and "denoise" not in r.timings_ms and len(r.flow) == len(src)
