@@ -8,7 +8,9 @@ then the service's own correspondence selection, RANSAC / flow, ranking and refi
 Rigid (the pairs of bench/rigid.py: rng 2026, real pairs as given and moved 6 times, then 100 synthetic pairs
 per overlap split): ``diffusion`` = the service (K = 3 DDIM chains, escalating to 8 when not ok); ``one_shot``
 = the one-shot plan as the only hypothesis (no escalation: it has no seed to vary); ``pooled`` = the service
-with the one-shot plan as one more hypothesis (``RegistrationPipeline.one_shot``), ranked with the chains.
+with the one-shot plan as one more hypothesis (``RegistrationPipeline.one_shot``), ranked with the chains;
+``at_escalation`` = the service, the one-shot plan joining the 5 extra chains only when it escalates (so an
+answer that is ``ok`` after the first 3 chains is the service's, bit for bit).
 Non-rigid (the pairs of bench/nonrigid.py, 60 per split): ``diffusion`` = the service at S = 1; ``one_shot`` =
 the one-shot plan with match threshold 0.01 (temperature and threshold picked on training-range pairs, seeds
 90,000.., where they gave the best 4DMatch-like NFMR).
@@ -38,7 +40,8 @@ NONRIGID_ONE_SHOT_THRESHOLD = 0.01
 
 def rigid_runs(pipe: RegistrationPipeline, p: dict[str, Any]) -> dict[str, bool]:
     out = {}
-    for name, one_shot, k, esc in (("diffusion", None, 3, 8), ("one_shot", "only", 1, None), ("pooled", "pooled", 3, 8)):
+    for name, one_shot, k, esc in (("diffusion", None, 3, 8), ("one_shot", "only", 1, None), ("pooled", "pooled", 3, 8),
+                                   ("at_escalation", "escalation", 3, 8)):
         pipe.one_shot = one_shot       # "only": no DDIM chain, and no escalation (the plan has no seed to vary)
         r = pipe.register(p["src"], p["ref"], seed=0, num_hypotheses=k, escalate_to=esc)
         rre, rte = errors(r.transformation, p["gt"])
@@ -102,8 +105,8 @@ def plot(results: dict[str, Any], path: Path) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     rs = results["rigid"]
     names = list(rs)
-    for i, m in enumerate(("diffusion", "one_shot", "pooled")):
-        axes[0].bar(np.arange(len(names)) + (i - 1) * 0.27, [rs[s][m] for s in names], 0.27, label=m)
+    for i, m in enumerate(("diffusion", "one_shot", "pooled", "at_escalation")):
+        axes[0].bar(np.arange(len(names)) + (i - 1.5) * 0.2, [rs[s][m] for s in names], 0.2, label=m)
     axes[0].set_xticks(range(len(names)), [n.replace("synthetic_", "").replace("real_3dmatch", "real") for n in names],
                        fontsize=8)
     axes[0].set_ylabel("registration recall")

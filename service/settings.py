@@ -46,6 +46,10 @@ class Settings(BaseSettings):
                                      "answer of the first default_hypotheses is not 'ok' (requests without "
                                      "num_hypotheses only; 0 = never)")
     max_hypotheses: int = Field(8, ge=1, le=16)
+    one_shot: str = Field("none", pattern="^(none|escalation|pooled)$", description="rigid mode: the backbone's "
+                          "one-shot plan (no denoiser) as one more hypothesis: none (default), escalation (with the "
+                          "extra chains when an answer escalates), pooled (on every request); README 'Denoiser vs "
+                          "one-shot matching'")
     log_level: str = "info"
     api_key: str | None = None
     cors_origins: list[str] = []

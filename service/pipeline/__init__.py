@@ -195,8 +195,9 @@ class RegistrationPipeline:
         # the K DDIM chains run side by side, one per core, each denoiser call on threads // workers cores
         self.chain_workers = max(1, min(self.threads, DEFAULT_HYPOTHESES))
         self.confidence_ranking = True     # False: by fitness alone, the earlier ranking (bench/escalation.py)
-        # bench/one_shot.py: "pooled" = the backbone's one-shot plan competes as one more hypothesis, "only" = it
-        # is the only one (no DDIM chain); None = the service (DDIM chains only)
+        # the backbone's one-shot plan as a hypothesis (bench/one_shot.py; setting DIFFREG_ONE_SHOT): None = never
+        # (DDIM chains only), "escalation" = with the extra chains when the answer escalates, "pooled" = always,
+        # "only" = instead of the chains
         self.one_shot: str | None = None
         method = icp_method(self.config.get("pose", {}))
         if method not in ICP_METHODS:
@@ -333,8 +334,9 @@ class RegistrationPipeline:
             if k_final <= k_hyp or init_c is not None or status in (None, "ok"):
                 break
             total_steps = k_final * schedule.num_steps                  # escalate: chains k_hyp .. k_final - 1
+            extra = list(range(k_hyp, k_final)) + ([ONE_SHOT_CHAIN] if self.one_shot == "escalation" else [])
             with timer("chains"):
-                more = _map(run_chain, range(k_hyp, k_final), min(self.chain_workers, k_final - k_hyp))
+                more = _map(run_chain, extra, min(self.chain_workers, len(extra)))
             outs += more
             hyps += [o[0] for o in more]
             k_hyp = k_final

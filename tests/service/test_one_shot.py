@@ -41,3 +41,46 @@ def test_nonrigid_switch_skips_the_denoiser():
     pipe.one_shot = True
     r = pipe.register(src, ref, match_threshold=0.0)
     assert r.num_steps == 0 and "denoise" not in r.timings_ms and len(r.flow) == len(src)
+
+
+def test_setting_switches_the_served_pipeline():
+    import pytest
+    from pydantic import ValidationError
+
+    from service.settings import Settings
+    from tests.conftest import make_client
+    for value, want in (("none", None), ("escalation", "escalation"), ("pooled", "pooled")):
+        clients = make_client(GOLDEN, ort_threads=1, one_shot=value)
+        try:
+            assert next(clients).app.state.pipeline.one_shot == want
+        finally:
+            clients.close()
+    with pytest.raises(ValidationError):
+        Settings(one_shot="only")                      # a bench switch, not a serving mode
+    assert Settings().one_shot == "none"
+
+
+class _FixedStatus:
+    """A stand-in calibration whose every answer has the given status (escalation follows it)."""
+
+    def __init__(self, status: str) -> None:
+        self.value = status
+
+    def confidence(self, features: dict) -> float:
+        return 0.9 if self.value == "ok" else 0.1
+
+    def status(self, confidence: float) -> str:
+        return self.value
+
+    def reasons(self, features: dict) -> list:
+        return []
+
+
+def test_escalation_mode_adds_the_one_shot_plan_only_when_escalating():
+    case = np.load(GOLDEN / "case_000.npz")
+    pipe = RegistrationPipeline.load(GOLDEN, threads=1)
+    for mode, status, want in ((None, "failed", [0, 1, 2]), ("escalation", "failed", [0, 1, 2, ONE_SHOT_CHAIN]),
+                               ("escalation", "ok", [0, 1])):
+        pipe.one_shot, pipe.calibration = mode, _FixedStatus(status)
+        r = pipe.register(case["src"], case["ref"], num_hypotheses=2, escalate_to=3)
+        assert sorted(h.chain for h in r.hypotheses) == want, (mode, status)
