@@ -37,6 +37,7 @@ def _load(model_dir: str | None, threads: int | None, mode: str = "rigid") -> An
     if mode == "nonrigid":
         return NonRigidPipeline.load(Path(model_dir) if model_dir else s.nonrigid_model_dir, threads or s.ort_threads)
     rigid = RegistrationPipeline.load(Path(model_dir) if model_dir else s.model_dir, threads or s.ort_threads)
+    rigid.one_shot = None if s.one_shot == "none" else s.one_shot          # DIFFREG_ONE_SHOT, as the server
     if mode == "image_to_cloud":
         return ImageToCloudPipeline.load(rigid, s.i2c_model_dir, threads or s.ort_threads, s.depth_model_dir)
     return rigid

@@ -125,7 +125,8 @@ class HypothesisModel(BaseModel):
     score: float = Field(..., description="fitness of that pose on the fine clouds (the ranking key)")
     inlier_ratio: float
     num_inliers: int
-    chain: int = Field(..., description="index k of the DDIM chain (its noise is seeded by (seed, k))")
+    chain: int = Field(..., description="index k of the DDIM chain (its noise is seeded by (seed, k)); 1000 = the "
+                       "backbone's one-shot plan (no denoiser), only with DIFFREG_ONE_SHOT")
 
 
 class TrustReason(BaseModel):
