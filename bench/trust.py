@@ -41,9 +41,12 @@ def main() -> None:
     ap.add_argument("--seed-offset", type=int, default=600, help="first TEST_SEEDS scene, relative")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--no-open3d", action="store_true")
+    ap.add_argument("--one-shot", choices=("none", "escalation", "pooled"), default="none",
+                    help="the one-shot hypothesis (DIFFREG_ONE_SHOT); default none, as served")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "trust.json")
     args = ap.parse_args()
     pipe = RegistrationPipeline.load(args.model_dir, threads=args.threads)
+    pipe.one_shot = None if args.one_shot == "none" else args.one_shot
     if pipe.calibration is None:
         sys.exit(f"{args.model_dir} has no calibration.json: run export/calibrate.py first")
     o3d = None if args.no_open3d else run_open3d(icp=True)
