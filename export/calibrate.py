@@ -52,6 +52,9 @@ def main() -> None:
     ap.add_argument("--non-overlap", type=float, default=0.2)
     ap.add_argument("--first-seed", type=int, default=50_000, help="first training-range scene seed used")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--one-shot", choices=("none", "escalation", "pooled"), default="none",
+                    help="collect the answers of a pipeline with the one-shot hypothesis (serve it with the same "
+                         "DIFFREG_ONE_SHOT); default none, as served")
     ap.add_argument("--l2", type=float, default=1e-2, help="L2 penalty of the logistic regression")
     ap.add_argument("--folds", type=int, default=5, help="folds (by scene) for Platt scaling and the thresholds")
     ap.add_argument("--collect-with", type=Path, default=None,
@@ -107,6 +110,7 @@ def collect(args: argparse.Namespace) -> tuple[list[dict], dict]:
     # fit from the raw features; a calibration only steers which answer is given (--collect-with)
     collect_cal = Calibration.load(args.collect_with) if args.collect_with is not None else None
     pipe = RegistrationPipeline(ModelManifest.load(args.model_dir), args.threads, collect_cal)
+    pipe.one_shot = None if args.one_shot == "none" else args.one_shot
     rng = np.random.default_rng(7)
     pairs = trust_pairs(range(args.first_seed, TRAIN_SEEDS.stop), args.pairs, args.non_overlap, rng)
     rows, labels = [], []
@@ -119,6 +123,7 @@ def collect(args: argparse.Namespace) -> tuple[list[dict], dict]:
             "correct": int(sum(labels)), "first_scene_seed": args.first_seed,
             "seed_range": "training (models.data.synthetic.TRAIN_SEEDS)", "model_version": pipe.manifest.version,
             "icp_method": icp_method(pipe.config["pose"]),
+            "one_shot": args.one_shot,
             "collected_with": None if collect_cal is None else {
                 "thresholds": collect_cal.thresholds, "fit_on": collect_cal.meta.get("command")},
             "command": "python export/calibrate.py " + " ".join(sys.argv[1:]), "fit_seconds": round(time.time() - t0)}

@@ -51,6 +51,7 @@ def stand_in(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> dict[str, Any]:
         def register(self, src: np.ndarray, ref: np.ndarray, seed: int = 0) -> _Result:
             rng = np.random.default_rng(len(seen.setdefault("calls", [])))
             seen["calls"].append(1)
+            seen["one_shot"] = getattr(self, "one_shot", "unset")
             return _Result({k: float(rng.normal()) for k in FEATURES})
 
     class Manifest:
@@ -127,3 +128,14 @@ def test_from_rows_takes_several_collections_and_refuses_a_scene_in_two(
     assert merged.meta["pairs"] == n_a + n_b and len(merged.meta["collections"]) == 2
     with pytest.raises(SystemExit, match="scenes also in an earlier"):
         _run(monkeypatch, "--model-dir", str(d), "--folds", "2", "--from-rows", str(a), str(a))
+
+
+def test_one_shot_collects_with_that_pipeline_and_records_it(
+        stand_in: dict[str, Any], monkeypatch: pytest.MonkeyPatch) -> None:
+    d = stand_in["dir"]
+    _run(monkeypatch, "--model-dir", str(d), "--pairs", "40", "--folds", "2", "--threads", "1")
+    assert stand_in["one_shot"] is None
+    assert json.loads((d / "calibration.json").read_text())["meta"]["one_shot"] == "none"
+    _run(monkeypatch, "--model-dir", str(d), "--pairs", "40", "--folds", "2", "--threads", "1", "--one-shot", "escalation")
+    assert stand_in["one_shot"] == "escalation"
+    assert json.loads((d / "calibration.json").read_text())["meta"]["one_shot"] == "escalation"
