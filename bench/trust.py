@@ -46,7 +46,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "trust.json")
     args = ap.parse_args()
     pipe = RegistrationPipeline.load(args.model_dir, threads=args.threads)
-    pipe.one_shot = None if args.one_shot == "none" else args.one_shot
+    pipe.one_shot = args.one_shot
     if pipe.calibration is None:
         sys.exit(f"{args.model_dir} has no calibration.json: run export/calibrate.py first")
     o3d = None if args.no_open3d else run_open3d(icp=True)

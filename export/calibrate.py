@@ -110,7 +110,7 @@ def collect(args: argparse.Namespace) -> tuple[list[dict], dict]:
     # fit from the raw features; a calibration only steers which answer is given (--collect-with)
     collect_cal = Calibration.load(args.collect_with) if args.collect_with is not None else None
     pipe = RegistrationPipeline(ModelManifest.load(args.model_dir), args.threads, collect_cal)
-    pipe.one_shot = None if args.one_shot == "none" else args.one_shot
+    pipe.one_shot = args.one_shot
     rng = np.random.default_rng(7)
     pairs = trust_pairs(range(args.first_seed, TRAIN_SEEDS.stop), args.pairs, args.non_overlap, rng)
     rows, labels = [], []

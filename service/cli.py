@@ -37,7 +37,7 @@ def _load(model_dir: str | None, threads: int | None, mode: str = "rigid") -> An
     if mode == "nonrigid":
         return NonRigidPipeline.load(Path(model_dir) if model_dir else s.nonrigid_model_dir, threads or s.ort_threads)
     rigid = RegistrationPipeline.load(Path(model_dir) if model_dir else s.model_dir, threads or s.ort_threads)
-    rigid.one_shot = None if s.one_shot == "none" else s.one_shot          # DIFFREG_ONE_SHOT, as the server
+    rigid.one_shot = s.one_shot                                            # DIFFREG_ONE_SHOT, as the server
     if mode == "image_to_cloud":
         return ImageToCloudPipeline.load(rigid, s.i2c_model_dir, threads or s.ort_threads, s.depth_model_dir)
     return rigid
@@ -57,8 +57,7 @@ def _image_to_cloud(args: argparse.Namespace, s: Settings, progress: Any, rid: s
     from pydantic import ValidationError
 
     from service.errors import BadInput
-    from service.pipeline.parse import check_geometry
-    from service.routes import _validation_detail, decode_i2c
+    from service.routes import _validation_detail, decode_i2c, image_to_cloud_call
     from service.schemas import RegisterOptions, image_to_cloud_response
     if args.intrinsics is None:
         raise BadInput("--mode image_to_cloud needs --intrinsics '{\"fx\": .., \"fy\": .., \"cx\": .., \"cy\": ..}'",
@@ -77,13 +76,8 @@ def _image_to_cloud(args: argparse.Namespace, s: Settings, progress: Any, rid: s
     image, cloud = _read("image", args.source), _read("cloud", args.target)
     inp = decode_i2c(image, _read("depth", args.depth), cloud, Path(args.target).name, opts, s,  # type: ignore[arg-type]
                      {"max_points": s.max_points, "min_points": s.min_points})
-    check_geometry(inp.cloud, "cloud")
-    pipe = _load(args.model_dir, args.threads, "image_to_cloud")
-    r = pipe.register(inp.image, inp.cloud, inp.intrinsics, inp.depth,
-                      1000.0 if opts.depth_scale is None else opts.depth_scale, num_steps=opts.num_steps,
-                      seed=opts.seed, num_hypotheses=opts.num_hypotheses or s.default_hypotheses, refine=opts.refine,
-                      voxel_size=opts.voxel_size, progress=progress, rgb_route=opts.rgb_route)
-    return image_to_cloud_response(r, rid, inp.warnings)
+    call, _, warnings = image_to_cloud_call(_load(args.model_dir, args.threads, "image_to_cloud"), inp, s)
+    return image_to_cloud_response(call(progress), rid, warnings)
 
 
 def cmd_register(args: argparse.Namespace) -> int:

@@ -72,7 +72,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         app.state.pipeline = RegistrationPipeline.load(settings.model_dir, settings.ort_threads)  # raises on mismatch
-        app.state.pipeline.one_shot = None if settings.one_shot == "none" else settings.one_shot
+        app.state.pipeline.one_shot = settings.one_shot
         log.info(f"model {app.state.pipeline.manifest.model_name} {app.state.pipeline.manifest.version} "
                  f"loaded from {settings.model_dir}")
         nr_dir = settings.nonrigid_model_dir

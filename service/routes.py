@@ -21,7 +21,7 @@ from service.errors import BadInput, DiffRegError, TooLarge
 from service.execution import Busy, Cancelled, CancelToken, Executor
 from service.jobs import JobStore
 from service.metrics import Metrics
-from service.pipeline import Prior, RegistrationPipeline, RegistrationResult
+from service.pipeline import Progress, Prior, RegistrationPipeline, RegistrationResult
 from service.pipeline.image_to_cloud import ImageToCloudPipeline, ImageToCloudResult
 from service.pipeline.images import Intrinsics, check_depth, check_intrinsics, decode_depth, decode_image
 from service.pipeline.nonrigid import NonRigidPipeline, NonRigidResult
@@ -371,9 +371,10 @@ def _budget(opts: RegisterOptions, settings: Settings) -> tuple[int, int | None,
     return k_hyp, escalate, opts.timeout_ms / 1000.0 if opts.timeout_ms else settings.request_timeout_s
 
 
-def _prepare_image_to_cloud(request: Request, inp: ImageToCloudInputs, settings: Settings
-                            ) -> tuple[ImageToCloudPipeline, Call, RegisterOptions, float, list[str]]:
-    pipeline = _image_to_cloud(request)
+def image_to_cloud_call(pipeline: ImageToCloudPipeline, inp: ImageToCloudInputs, settings: Settings
+                        ) -> tuple[Callable[[Progress], ImageToCloudResult], float, list[str]]:
+    """Check a decoded image-to-cloud request against ``pipeline`` and the limits -> (call(progress) that runs it,
+    timeout in seconds, warnings). Shared by POST /register and the CLI, so both answer the same."""
     opts = inp.opts
     if inp.depth is None and not pipeline.rgb_available:
         raise BadInput("mode=image_to_cloud without depth needs the RGB-only image-to-cloud model, which this server "
@@ -390,13 +391,20 @@ def _prepare_image_to_cloud(request: Request, inp: ImageToCloudInputs, settings:
     f_m = UNIT_M[opts.units]
     depth_scale = 1000.0 if opts.depth_scale is None else float(opts.depth_scale)
 
-    def call_i2c(token: CancelToken) -> ImageToCloudResult:
+    def call_i2c(progress: Progress) -> ImageToCloudResult:
         r = pipeline.register(inp.image, cloud, inp.intrinsics, inp.depth, depth_scale, num_steps=opts.num_steps,
                               seed=opts.seed, num_hypotheses=k_hyp, refine=opts.refine, voxel_size=opts.voxel_size,
-                              progress=token.check, escalate_to=escalate, rgb_route=opts.rgb_route)
+                              progress=progress, escalate_to=escalate, rgb_route=opts.rgb_route)
         r.transformation[:3, 3] /= f_m                                     # back in the cloud's units
         return r
-    return pipeline, call_i2c, opts, timeout_s, warnings
+    return call_i2c, timeout_s, warnings
+
+
+def _prepare_image_to_cloud(request: Request, inp: ImageToCloudInputs, settings: Settings
+                            ) -> tuple[ImageToCloudPipeline, Call, RegisterOptions, float, list[str]]:
+    pipeline = _image_to_cloud(request)
+    call, timeout_s, warnings = image_to_cloud_call(pipeline, inp, settings)
+    return pipeline, lambda token: call(token.check), inp.opts, timeout_s, warnings
 
 
 async def _prepare_call(request: Request) -> tuple[AnyPipeline, Call, RegisterOptions, float, list[str]]:

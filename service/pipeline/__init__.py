@@ -37,6 +37,7 @@ DEFAULT_HYPOTHESES = 3        # K: 18/20 -> 20/20 random motions of the real pai
 ESCALATE_HYPOTHESES = 8       # K after escalation: when the best of the first K is not "ok" (README, Hypotheses)
 ONE_SHOT_CHAIN = 1000         # chain index of the one-shot hypothesis (no DDIM chain has it)
 ONE_SHOT_TEMPERATURE = 0.02   # dual-softmax temperature of the one-shot plan (cosine similarities)
+ONE_SHOT_MODES = (None, "none", "escalation", "pooled", "only")   # RegistrationPipeline.one_shot
 
 
 def one_shot_plan(src_feats: NDArray[np.floating], ref_feats: NDArray[np.floating], temperature: float
@@ -195,15 +196,25 @@ class RegistrationPipeline:
         # the K DDIM chains run side by side, one per core, each denoiser call on threads // workers cores
         self.chain_workers = max(1, min(self.threads, DEFAULT_HYPOTHESES))
         self.confidence_ranking = True     # False: by fitness alone, the earlier ranking (bench/escalation.py)
-        # the backbone's one-shot plan as a hypothesis (bench/one_shot.py; setting DIFFREG_ONE_SHOT): None = never
-        # (DDIM chains only), "escalation" = with the extra chains when the answer escalates, "pooled" = always,
-        # "only" = instead of the chains
-        self.one_shot: str | None = None
+        self.one_shot = None
         method = icp_method(self.config.get("pose", {}))
         if method not in ICP_METHODS:
             raise ModelContractError(f"manifest pose.icp_method {method!r}: this service knows {list(ICP_METHODS)}")
         self.backbone = manifest.open_graph("backbone", threads)
         self.denoiser = manifest.open_graph("denoiser", max(1, self.threads // self.chain_workers))
+
+    @property
+    def one_shot(self) -> str | None:
+        """The backbone's one-shot plan as a hypothesis (bench/one_shot.py; setting DIFFREG_ONE_SHOT): None = never
+        (DDIM chains only; "none" sets it too), "escalation" = with the extra chains when the answer escalates,
+        "pooled" = always, "only" = instead of the chains."""
+        return self._one_shot
+
+    @one_shot.setter
+    def one_shot(self, mode: str | None) -> None:
+        if mode not in ONE_SHOT_MODES:
+            raise ValueError(f"one_shot {mode!r}: one of {ONE_SHOT_MODES}")
+        self._one_shot = None if mode == "none" else mode
 
     @classmethod
     def load(cls, model_dir: Path | str, threads: int = 2) -> "RegistrationPipeline":

@@ -16,6 +16,7 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 import export.calibrate as calibrate  # noqa: E402
+from service.pipeline import RegistrationPipeline  # noqa: E402
 from service.pipeline.trust import FEATURES, Calibration  # noqa: E402
 
 
@@ -43,10 +44,13 @@ def stand_in(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> dict[str, Any]:
     seen: dict[str, Any] = {}
 
     class Pipeline:
+        one_shot = RegistrationPipeline.one_shot          # the real switch ("none" -> None)
+
         def __init__(self, manifest: Any, threads: int, calibration: Calibration | None) -> None:
             seen["calibration"] = calibration
             self.manifest = manifest
             self.config = {"pose": {}}
+            self.one_shot = None
 
         def register(self, src: np.ndarray, ref: np.ndarray, seed: int = 0) -> _Result:
             rng = np.random.default_rng(len(seen.setdefault("calls", [])))

@@ -84,3 +84,12 @@ def test_escalation_mode_adds_the_one_shot_plan_only_when_escalating():
         pipe.one_shot, pipe.calibration = mode, _FixedStatus(status)
         r = pipe.register(case["src"], case["ref"], num_hypotheses=2, escalate_to=3)
         assert sorted(h.chain for h in r.hypotheses) == want, (mode, status)
+
+
+def test_one_shot_switch_refuses_an_unknown_mode():
+    import pytest
+    pipe = RegistrationPipeline.load(GOLDEN, threads=1)
+    pipe.one_shot = "none"
+    assert pipe.one_shot is None
+    with pytest.raises(ValueError, match="one_shot"):
+        pipe.one_shot = "always"
