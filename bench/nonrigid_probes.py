@@ -28,7 +28,7 @@ from scipy.spatial import cKDTree
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.common import write_results  # noqa: E402
+from bench.common import run_meta, write_results  # noqa: E402
 from bench.nonrigid import correspondence_metrics, metric_index, test_pairs  # noqa: E402
 from bench.nonrigid_tuning import TUNING_SEEDS  # noqa: E402
 from models.data.deforming import MATCH_SPLITS, DeformPair  # noqa: E402
@@ -174,10 +174,8 @@ def main() -> None:
                                "oracle_best_of_k_nfmr": round(float(nfmr.max(1).mean()), 4),
                                "picked_by_fitness_nfmr": round(float(nfmr[rows, fit.argmax(1)].mean()), 4)}
         print(split, out["nicp"][split], out["seeds"][split], flush=True)
-    out["meta"] = {"pairs_per_split": args.pairs_per_split, "seeds": args.seeds, "pair_seeds": "90000..",
-                   "variants": {v: {**NICP_DEFAULTS, **c} for v, c in VARIANTS.items()},
-                   "model": pipe.info()["model_name"] + " " + pipe.info()["version"],
-                   "command": "python bench/nonrigid_probes.py " + " ".join(sys.argv[1:])}
+    out["meta"] = run_meta(pipe.manifest, pairs_per_split=args.pairs_per_split, seeds=args.seeds, pair_seeds="90000..",
+                           variants={v: {**NICP_DEFAULTS, **c} for v, c in VARIANTS.items()})
     write_results(out, args.out)
 
 

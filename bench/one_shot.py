@@ -27,7 +27,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.common import machine, pyplot, write_results  # noqa: E402
+from bench.common import pyplot, run_meta, write_results  # noqa: E402
 from bench.nonrigid import correspondence_metrics, test_pairs  # noqa: E402
 from bench.rigid import REAL, RRE_MAX, RTE_MAX, errors, real_pairs, synthetic_pairs  # noqa: E402
 from models.data.deforming import MATCH_SPLITS  # noqa: E402
@@ -88,13 +88,10 @@ def main() -> None:
                                       for m, rows in per.items()}
         results["nonrigid"][split]["pairs"] = len(per["diffusion"])
         print(split, results["nonrigid"][split], flush=True)
-    info = pipe.info()
-    results["meta"] = {"rigid_model": f"{info['model_name']} {info['version']}",
-                       "nonrigid_model": f"{nr.info()['model_name']} {nr.info()['version']}",
-                       "temperature": ONE_SHOT_TEMPERATURE, "nonrigid_one_shot_threshold": NONRIGID_ONE_SHOT_THRESHOLD,
-                       "ort_threads": args.threads, "machine": machine(),
-                       "command": "python bench/one_shot.py " + " ".join(sys.argv[1:]),
-                       "criteria": f"rigid: RRE < {RRE_MAX} deg and RTE < {RTE_MAX} m; non-rigid: bench/nonrigid.py's"}
+    results["meta"] = run_meta(pipe.manifest, nonrigid_model=f"{nr.manifest.model_name} {nr.manifest.version}",
+                               temperature=ONE_SHOT_TEMPERATURE, nonrigid_one_shot_threshold=NONRIGID_ONE_SHOT_THRESHOLD,
+                               ort_threads=args.threads,
+                               criteria=f"rigid: RRE < {RRE_MAX} deg and RTE < {RTE_MAX} m; non-rigid: bench/nonrigid.py's")
     write_results(results, args.out, plot)
 
 

@@ -25,7 +25,7 @@ from scipy.spatial import cKDTree
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.common import write_results  # noqa: E402
+from bench.common import run_meta, write_results  # noqa: E402
 from bench.compare_models import SPLITS, train_range_pairs  # noqa: E402
 from bench.nonrigid_probes import voxel_pick  # noqa: E402
 from bench.rigid import RRE_MAX, RTE_MAX, errors  # noqa: E402
@@ -110,9 +110,7 @@ def main() -> None:
         out["splits"][name] = {k: round(float(np.mean([r[k] for r in rows])), 4) for k in ("served", "oracle", "best_fit")}
         out["splits"][name]["pairs"] = len(rows)
         print(name, out["splits"][name], flush=True)
-    info = pipe.info()
-    out["meta"] = {"model": info["model_name"], "version": info["version"], "top": TOP, "vote_radius_m": VOTE_RADIUS,
-                   "command": "python bench/rigid_symmetry_probe.py " + " ".join(sys.argv[1:])}
+    out["meta"] = run_meta(pipe.manifest, top=TOP, vote_radius_m=VOTE_RADIUS)
     write_results(out, args.out)
 
 
