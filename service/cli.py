@@ -52,27 +52,39 @@ def _read(name: str, path: str | None) -> bytes | None:
     return p.read_bytes()
 
 
-def _image_to_cloud(args: argparse.Namespace, s: Settings, progress: Any, rid: str) -> dict[str, Any]:
-    """SOURCE = image, TARGET = cloud: decoded and checked as POST /register does, then the same pipeline."""
+def _options(args: argparse.Namespace) -> Any:
+    """The command line as the request's RegisterOptions: the same fields, ranges, mode rules and messages as
+    POST /register."""
     from pydantic import ValidationError
 
     from service.errors import BadInput
-    from service.routes import _validation_detail, decode_i2c, image_to_cloud_call
-    from service.schemas import RegisterOptions, image_to_cloud_response
-    if args.intrinsics is None:
+    from service.routes import _validation_detail
+    from service.schemas import RegisterOptions
+    if args.depth is not None and args.mode != "image_to_cloud":
+        raise BadInput("--depth: only with --mode image_to_cloud", field="depth")
+    intrinsics = None
+    if args.intrinsics is not None:
+        try:
+            intrinsics = json.loads(args.intrinsics)
+        except json.JSONDecodeError as e:
+            raise BadInput(f"--intrinsics is not JSON: {e}", field="intrinsics") from None
+    elif args.mode == "image_to_cloud":
         raise BadInput("--mode image_to_cloud needs --intrinsics '{\"fx\": .., \"fy\": .., \"cx\": .., \"cy\": ..}'",
                        field="intrinsics")
     try:
-        opts = RegisterOptions.model_validate({
-            "mode": "image_to_cloud", "intrinsics": json.loads(args.intrinsics), "depth_scale": args.depth_scale,
-            "rgb_route": args.rgb_route, "num_steps": args.num_steps, "seed": args.seed,
-            "voxel_size": args.voxel_size, "refine": not args.no_refine, "num_hypotheses": args.hypotheses})
-    except json.JSONDecodeError as e:
-        raise BadInput(f"--intrinsics is not JSON: {e}", field="intrinsics") from None
+        return RegisterOptions.model_validate({
+            "mode": args.mode, "num_steps": args.num_steps, "seed": args.seed, "num_hypotheses": args.hypotheses,
+            "voxel_size": args.voxel_size, "refine": not args.no_refine, "return_steps": args.return_steps,
+            "intrinsics": intrinsics, "depth_scale": args.depth_scale, "rgb_route": args.rgb_route})
     except ValidationError as e:
         raise BadInput(_validation_detail(e)) from None
-    if args.return_steps:
-        raise BadInput("--return-steps: not available with mode=image_to_cloud", field="return_steps")
+
+
+def _image_to_cloud(args: argparse.Namespace, s: Settings, progress: Any, rid: str) -> dict[str, Any]:
+    """SOURCE = image, TARGET = cloud: decoded and checked as POST /register does, then the same pipeline."""
+    from service.routes import decode_i2c, image_to_cloud_call
+    from service.schemas import image_to_cloud_response
+    opts = _options(args)
     image, cloud = _read("image", args.source), _read("cloud", args.target)
     inp = decode_i2c(image, _read("depth", args.depth), cloud, Path(args.target).name, opts, s,  # type: ignore[arg-type]
                      {"max_points": s.max_points, "min_points": s.min_points})
@@ -80,11 +92,32 @@ def _image_to_cloud(args: argparse.Namespace, s: Settings, progress: Any, rid: s
     return image_to_cloud_response(call(progress), rid, warnings)
 
 
+def _clouds(args: argparse.Namespace, s: Settings, progress: Any, rid: str) -> dict[str, Any]:
+    """SOURCE and TARGET clouds, mode rigid or nonrigid: checked and budgeted as POST /register does (a
+    ``--hypotheses`` K is kept, no K escalates, limits of DIFFREG_MAX_*), then the same pipeline."""
+    from service.pipeline.parse import parse_cloud
+    from service.routes import _budget, check_geometry
+    from service.schemas import nonrigid_response, register_response
+    opts = _options(args)
+    clouds = [parse_cloud(_read(name, path), Path(path).name, field=name,  # type: ignore[arg-type]
+                          max_points=s.max_points, min_points=s.min_points)
+              for name, path in (("source", args.source), ("target", args.target))]
+    for name, pts in zip(("source", "target"), clouds):
+        check_geometry(pts, name)
+    k_hyp, escalate, _ = _budget(opts, s)
+    pipe = _load(args.model_dir, args.threads, args.mode)
+    model = {"name": pipe.manifest.model_name, "version": pipe.manifest.version}
+    if args.mode == "nonrigid":
+        result = pipe.register(clouds[0], clouds[1], num_steps=opts.num_steps, seed=opts.seed, progress=progress)
+        return nonrigid_response(result, model, rid)
+    result = pipe.register(clouds[0], clouds[1], num_steps=opts.num_steps, seed=opts.seed,
+                           voxel_size=opts.voxel_size, refine=opts.refine, num_hypotheses=k_hyp,
+                           progress=progress, escalate_to=escalate)
+    return register_response(result, model, rid, opts.return_steps)
+
+
 def cmd_register(args: argparse.Namespace) -> int:
     from tqdm import tqdm
-
-    from service.pipeline.parse import parse_cloud
-    from service.schemas import nonrigid_response, register_response
 
     s = Settings()
     bar = tqdm(total=1, desc="register", unit="step", disable=args.quiet, file=sys.stderr, dynamic_ncols=True)
@@ -98,22 +131,7 @@ def cmd_register(args: argparse.Namespace) -> int:
 
     rid = f"cli-{uuid.uuid4().hex[:12]}"
     try:
-        if args.mode == "image_to_cloud":
-            doc = _image_to_cloud(args, s, progress, rid)
-        else:
-            clouds = [parse_cloud(_read(name, path), Path(path).name, field=name,  # type: ignore[arg-type]
-                                  max_points=s.max_points, min_points=s.min_points)
-                      for name, path in (("source", args.source), ("target", args.target))]
-            pipe = _load(args.model_dir, args.threads, args.mode)
-            model = {"name": pipe.manifest.model_name, "version": pipe.manifest.version}
-        if args.mode == "nonrigid":
-            result = pipe.register(clouds[0], clouds[1], num_steps=args.num_steps, seed=args.seed, progress=progress)
-            doc = nonrigid_response(result, model, rid)
-        elif args.mode == "rigid":
-            result = pipe.register(clouds[0], clouds[1], num_steps=args.num_steps, seed=args.seed,
-                                   voxel_size=args.voxel_size, refine=not args.no_refine,
-                                   num_hypotheses=args.hypotheses or s.default_hypotheses, progress=progress)
-            doc = register_response(result, model, rid, args.return_steps)
+        doc = (_image_to_cloud if args.mode == "image_to_cloud" else _clouds)(args, s, progress, rid)
     finally:
         bar.close()
     text = json.dumps(doc, indent=1)

@@ -51,6 +51,49 @@ def test_cli_bad_input_exit_2(tmp_path, golden_dir, capsys):
     assert main(["--model-dir", str(golden_dir), "register", str(tmp_path / "nope.ply"), str(bad)]) == 2
 
 
+def test_cli_budget_is_the_servers(tmp_path, golden_dir, monkeypatch):
+    """A --hypotheses K is kept (no escalation), none given escalates to DIFFREG_ESCALATE_HYPOTHESES: as POST
+    /register decides it (routes._budget), not the pipeline's own defaults."""
+    from service.pipeline import RegistrationPipeline
+    from service.settings import Settings
+    seen = []
+    real = RegistrationPipeline.register
+
+    def spy(self, *a, **kw):
+        seen.append((kw["num_hypotheses"], kw["escalate_to"]))
+        return real(self, *a, **kw)
+    monkeypatch.setattr(RegistrationPipeline, "register", spy)
+    monkeypatch.setenv("DIFFREG_ESCALATE_HYPOTHESES", "6")
+    s, t = write_pair(tmp_path, golden_dir)
+    base = ["--model-dir", str(golden_dir), "register", str(s), str(t), "--quiet", "--out", str(tmp_path / "r.json")]
+    assert main(base + ["--hypotheses", "2"]) == 0
+    assert main(base) == 0
+    assert seen == [(2, None), (Settings().default_hypotheses, 6)]
+
+
+def test_cli_cloud_modes_bad_input_exit_2(tmp_path, golden_dir, capsys):
+    s, t = write_pair(tmp_path, golden_dir)
+    line = tmp_path / "line.xyz"
+    line.write_text("\n".join(f"{i * 0.01} 0 0" for i in range(500)))
+    base = ["--model-dir", str(golden_dir), "register", str(s), str(t), "--quiet"]
+    cases = [(["--hypotheses", "0"], "num_hypotheses"),
+             (["--hypotheses", "99"], "num_hypotheses"),
+             (["--num-steps", "0"], "num_steps"),
+             (["--voxel-size", "7"], "voxel_size"),
+             (["--depth", str(t)], "--depth"),                                # image_to_cloud only
+             (["--intrinsics", '{"fx": 1, "fy": 1, "cx": 1, "cy": 1}'], "intrinsics"),
+             (["--depth-scale", "1000"], "depth_scale"),
+             (["--mode", "nonrigid", "--hypotheses", "3"], "num_hypotheses"),   # rigid-only options
+             (["--mode", "nonrigid", "--return-steps"], "return_steps"),
+             (["--mode", "nonrigid", "--no-refine"], "refine")]
+    for extra, msg in cases:
+        assert main(base + extra) == 2, extra
+        err = capsys.readouterr().err
+        assert msg in err and "Traceback" not in err, (extra, err)
+    assert main(["--model-dir", str(golden_dir), "register", str(line), str(t), "--quiet"]) == 2
+    assert "source" in capsys.readouterr().err                            # colinear: as the server's 422
+
+
 def test_cli_bad_model_dir_exit_3(tmp_path, capsys):
     s = tmp_path / "s.xyz"
     s.write_text("\n".join(f"{i % 10} {i // 10 % 10} {i // 100}" for i in range(500)))
@@ -111,7 +154,7 @@ def test_cli_image_to_cloud_bad_input_exit_2(tmp_path, golden_dir, capsys, monke
              (["--intrinsics", k, "--depth", str(tmp_path / "nope.png")], "depth: no such file"),
              (["--intrinsics", k, "--depth", str(tmp_path / "cloud.ply")], "depth"),   # not a PNG
              (["--intrinsics", k, "--depth-scale", "-1"], "depth_scale"),
-             (["--intrinsics", k, "--return-steps"], "--return-steps"),
+             (["--intrinsics", k, "--return-steps"], "return_steps"),
              (["--intrinsics", k], "depth")]                                # RGB only, this server has no RGB model
     for extra, msg in cases:
         assert main(base + extra) == 2, extra
