@@ -216,6 +216,18 @@ class RegistrationPipeline:
             raise ValueError(f"one_shot {mode!r}: one of {ONE_SHOT_MODES}")
         self._one_shot = None if mode == "none" else mode
 
+    def calibration_mismatch(self) -> str | None:
+        """Why the calibration does not describe the answers this pipeline gives, or None: it was collected with
+        another one-shot mode (its meta's ``one_shot``; calibrations older than that key: none)."""
+        if self.calibration is None:
+            return None
+        fit = self.calibration.meta.get("one_shot") or "none"
+        mode = self.one_shot or "none"
+        if fit == mode:
+            return None
+        return (f"calibration.json was collected with one_shot={fit}, the pipeline runs one_shot={mode}: confidence "
+                f"and status are not calibrated for its answers (refit: export/calibrate.py --one-shot {mode})")
+
     @classmethod
     def load(cls, model_dir: Path | str, threads: int = 2) -> "RegistrationPipeline":
         """Raises ModelContractError when anything on disk disagrees with the manifest."""

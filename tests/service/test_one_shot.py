@@ -93,3 +93,39 @@ def test_one_shot_switch_refuses_an_unknown_mode():
     assert pipe.one_shot is None
     with pytest.raises(ValueError, match="one_shot"):
         pipe.one_shot = "always"
+
+
+def test_calibration_mismatch_names_the_one_shot_modes(tmp_path, capsys):
+    """A calibration collected with one one-shot mode does not describe answers of another; the server warns."""
+    import json
+    import shutil
+    from dataclasses import replace
+
+    from service.pipeline.trust import FEATURES, Calibration
+    from tests.conftest import make_client
+    pipe = RegistrationPipeline.load(GOLDEN, threads=1)
+    n = len(FEATURES)
+    cal = Calibration(features=list(FEATURES), mean=[0.0] * n, std=[1.0] * n, weights=[0.1] * n, bias=0.0,
+                      thresholds={"failed": 0.2, "ok": 0.8})
+    for fit_meta, mode, want in (({}, None, None), ({}, "escalation", "one_shot=none"),
+                                 ({"one_shot": "escalation"}, "escalation", None),
+                                 ({"one_shot": "escalation"}, None, "one_shot=escalation"),
+                                 ({"one_shot": "pooled"}, "escalation", "--one-shot escalation")):
+        pipe.calibration, pipe.one_shot = replace(cal, meta=fit_meta), mode
+        got = pipe.calibration_mismatch()
+        assert (got is None) if want is None else (want in got), (fit_meta, mode, got)
+    pipe.calibration = None
+    assert pipe.calibration_mismatch() is None                       # no calibration: nothing to mismatch
+    model = tmp_path / "model"
+    shutil.copytree(GOLDEN, model)
+    replace(cal, meta={"one_shot": "none"}).save(model / "calibration.json")
+    for mode, warned in (("none", False), ("pooled", True)):
+        capsys.readouterr()
+        clients = make_client(model, ort_threads=1, one_shot=mode)
+        try:
+            next(clients)
+            lines = [json.loads(x) for x in capsys.readouterr().err.splitlines() if x.startswith("{")]
+            got = [x for x in lines if "calibration.json was collected" in x["msg"]]
+            assert bool(got) == warned and all(x["level"] == "warning" for x in got), (mode, lines)
+        finally:
+            clients.close()
