@@ -58,7 +58,7 @@ def _options(args: argparse.Namespace) -> Any:
     from pydantic import ValidationError
 
     from service.errors import BadInput
-    from service.routes import _validation_detail
+    from service.routes import validation_detail
     from service.schemas import RegisterOptions
     if args.depth is not None and args.mode != "image_to_cloud":
         raise BadInput("--depth: only with --mode image_to_cloud", field="depth")
@@ -77,7 +77,7 @@ def _options(args: argparse.Namespace) -> Any:
             "voxel_size": args.voxel_size, "refine": not args.no_refine, "return_steps": args.return_steps,
             "intrinsics": intrinsics, "depth_scale": args.depth_scale, "rgb_route": args.rgb_route})
     except ValidationError as e:
-        raise BadInput(_validation_detail(e)) from None
+        raise BadInput(validation_detail(e)) from None
 
 
 def _image_to_cloud(args: argparse.Namespace, s: Settings, progress: Any, rid: str) -> dict[str, Any]:

@@ -135,7 +135,7 @@ def _parse_json(body: bytes, settings: Settings, limits: dict[str, int]
     try:
         req = RegisterJSON.model_validate(raw)
     except ValidationError as e:
-        raise BadInput(_validation_detail(e)) from None
+        raise BadInput(validation_detail(e)) from None
     src = parse_points_json(req.source, field="source", **limits)
     ref = parse_points_json(req.target, field="target", **limits)
     return src, ref, RegisterOptions(**req.model_dump(exclude={"source", "target"}))
@@ -187,7 +187,7 @@ async def _parse_i2c_form(files: dict[str, UploadFile], fields: dict[str, Any], 
     try:
         opts = RegisterOptions.model_validate({k: _form_value(k, v) for k, v in fields.items()})
     except ValidationError as e:
-        raise BadInput(_validation_detail(e)) from None
+        raise BadInput(validation_detail(e)) from None
     data = {name: await files[name].read() for name in files}
     return await run_in_threadpool(decode_i2c, data["image"], data.get("depth"), data["cloud"],
                                    files["cloud"].filename, opts, settings, limits)
@@ -230,7 +230,7 @@ async def _parse_request(request: Request, settings: Settings
         try:
             opts = RegisterOptions.model_validate({k: _form_value(k, v) for k, v in fields.items()})
         except ValidationError as e:
-            raise BadInput(_validation_detail(e)) from None
+            raise BadInput(validation_detail(e)) from None
         clouds = []
         for name in _FORM_FILES:
             data = await files[name].read()
@@ -260,7 +260,7 @@ def _form_value(key: str, value: str) -> Any:
     return value
 
 
-def _validation_detail(e: ValidationError) -> str:
+def validation_detail(e: ValidationError) -> str:
     parts = []
     for err in e.errors():
         loc = ".".join(str(x) for x in err["loc"]) or "body"
