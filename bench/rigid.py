@@ -176,10 +176,15 @@ def main() -> None:
     ap.add_argument("--real-motions", type=int, default=10, help="random motions per real pair (moved split)")
     ap.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads")
     ap.add_argument("--no-open3d", action="store_true")
+    ap.add_argument("--one-shot", choices=("none", "escalation", "pooled"), default="none",
+                    help="the one-shot hypothesis (DIFFREG_ONE_SHOT); default none, as served")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "rigid.json")
     args = ap.parse_args()
 
     pipe = RegistrationPipeline.load(args.model_dir, threads=args.threads)
+    pipe.one_shot = args.one_shot
+    if pipe.calibration_mismatch():
+        print(f"warning: {pipe.calibration_mismatch()}", flush=True)
     methods: dict[str, Callable[[dict[str, Any]], dict[str, Any]]] = {
         "diffreg": run_diffreg(pipe, args.num_steps, args.hypotheses)}
     if not args.no_open3d:

@@ -49,6 +49,8 @@ def main() -> None:
     pipe.one_shot = args.one_shot
     if pipe.calibration is None:
         sys.exit(f"{args.model_dir} has no calibration.json: run export/calibrate.py first")
+    if pipe.calibration_mismatch():
+        print(f"warning: {pipe.calibration_mismatch()}", flush=True)
     o3d = None if args.no_open3d else run_open3d(icp=True)
     pairs = trust_pairs(range(TEST_SEEDS.start + args.seed_offset, TEST_SEEDS.stop), args.pairs, args.non_overlap,
                         np.random.default_rng(11))
