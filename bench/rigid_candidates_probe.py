@@ -38,6 +38,7 @@ sys.path.insert(0, str(ROOT))
 from bench.common import run_meta, write_results  # noqa: E402
 from bench.compare_models import SPLITS, train_range_pairs  # noqa: E402
 from bench.nonrigid_probes import voxel_pick  # noqa: E402
+from bench.rigid import REAL, real_pairs, synthetic_pairs  # noqa: E402
 from bench.rigid_symmetry_probe import CUBE, VOTE_RADIUS, manhattan_frame, ok  # noqa: E402
 from service.pipeline import (ONE_SHOT_TEMPERATURE, SCORE_POINTS, RegistrationPipeline, backbone_feed,  # noqa: E402
                               one_shot_plan)
@@ -137,17 +138,30 @@ def main() -> None:
     ap.add_argument("--model-dir", type=Path, default=DEFAULT_MODEL_DIR)
     ap.add_argument("--pairs-per-split", type=int, default=60)
     ap.add_argument("--margin", type=float, default=0.0, help="confidence a candidate must gain over the answer")
+    ap.add_argument("--held-out", action="store_true", help="bench/rigid.py's held-out pairs instead (its splits, "
+                    "same pairs as `bench/rigid.py --real-motions 6`): a check of the margin chosen on training range")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "rigid_candidates_probe.json")
     args = ap.parse_args()
     pipe = RegistrationPipeline.load(args.model_dir, threads=args.threads)
     if pipe.calibration is None:
         raise SystemExit(f"{args.model_dir}: no calibration.json; this probe picks by its confidence")
-    rng = np.random.default_rng(11)
+    if args.held_out:                          # bench/rigid.py's order of draws from its generator, so its pairs
+        rng = np.random.default_rng(2026)
+        splits = {}
+        if (REAL / "pairs.json").exists():
+            splits["real_3dmatch"] = real_pairs(rng, motions=0)
+            splits["real_3dmatch_moved"] = real_pairs(rng, motions=6)
+        splits["synthetic_overlap_10_30"] = synthetic_pairs(args.pairs_per_split, 0.1, 0.3, rng)
+        splits["synthetic_overlap_30_100"] = synthetic_pairs(args.pairs_per_split, 0.3, 1.01, rng)
+    else:
+        rng = np.random.default_rng(11)
+        splits = {name: train_range_pairs(args.pairs_per_split, lo, hi, first, rng)
+                  for name, (lo, hi, first) in SPLITS.items()}
     out: dict[str, Any] = {"splits": {}, "per_pair": {}}
-    for name, (lo, hi, first) in SPLITS.items():
+    for name, pairs in splits.items():
         rows = []
-        for k, p in enumerate(train_range_pairs(args.pairs_per_split, lo, hi, first, rng)):
+        for k, p in enumerate(pairs):
             rows.append(probe(pipe, p, args.margin))
             print(f"[{name} {k + 1}] {rows[-1]}", flush=True)
         out["per_pair"][name] = rows
