@@ -75,6 +75,8 @@ class Judge:
         self.pipe, self.c_src, self.c_ref = pipe, src.mean(0), ref.mean(0)
         s_in, r_in = pipe._prepare(src - self.c_src, None, "source"), pipe._prepare(ref - self.c_ref, None, "target")
         bb = pipe.backbone.run(**backbone_feed(s_in, r_in))
+        self.feats = {"src_feats": bb["src_feats"], "ref_feats": bb["ref_feats"],    # the denoiser's inputs
+                      "src_points_c": s_in.points_c, "ref_points_c": r_in.points_c}
         self.src_f, self.ref_f = s_in.points_f.astype(np.float64), r_in.points_f.astype(np.float64)
         self.src_tree, self.ref_tree = cKDTree(self.src_f), cKDTree(self.ref_f)
         self.score = self.src_f[::max(1, len(self.src_f) // SCORE_POINTS)]
@@ -105,7 +107,9 @@ class Judge:
         return icp_point_to_plane(self.coarse, self.ref_tree, self.ref_f, t, 0.05, 20)
 
 
-def probe(pipe: RegistrationPipeline, p: dict[str, Any], margin: float) -> dict[str, Any]:
+def candidates(pipe: RegistrationPipeline, p: dict[str, Any]) -> dict[str, Any]:
+    """One pair: the served answer, its judge, and the box-turn candidates (all, and the TOP refined by ICP),
+    every pose in the judge's re-centred frames."""
     r = pipe.register(p["src"], p["ref"], seed=0)
     j = Judge(pipe, p["src"], p["ref"], r)
     t0, gt = j.centred(r.transformation), j.centred(p["gt"])
@@ -122,15 +126,38 @@ def probe(pipe: RegistrationPipeline, p: dict[str, Any], margin: float) -> dict[
                 cands.append(make_transform(rot, t))
     coarse_fit = [fitness_rmse(j.coarse, j.ref_tree, t, 0.1)[0] for t in cands]
     refined = [j.refine(cands[i]) for i in np.argsort(coarse_fit)[::-1][:TOP]]
+    return {"result": r, "judge": j, "served": t0, "gt": gt, "candidates": cands, "coarse_fit": coarse_fit,
+            "refined": refined}
+
+
+def probe(pipe: RegistrationPipeline, p: dict[str, Any], margin: float) -> dict[str, Any]:
+    c = candidates(pipe, p)
+    j, t0, gt, refined = c["judge"], c["served"], c["gt"], c["refined"]
     confs = [j.confidence(t) for t in refined]
     fits = [fitness_rmse(j.score, j.ref_tree, t, 2.0 * j.vs)[0] for t in refined]
     c0, f0 = j.confidence(t0), fitness_rmse(j.score, j.ref_tree, t0, 2.0 * j.vs)[0]
     served = ok(t0, gt)
     bc, bf = int(np.argmax(confs)), int(np.argmax(fits))
-    return {"served": served, "oracle": served or any(ok(t, gt) for t in cands + refined),
+    return {"served": served, "oracle": served or any(ok(t, gt) for t in c["candidates"] + refined),
             "best_conf": ok(refined[bc], gt) if confs[bc] > c0 + margin else served,
             "best_fit": ok(refined[bf], gt) if fits[bf] > f0 else served,
-            "status": r.status, "conf_served": round(c0, 4), "conf_best": round(confs[bc], 4)}
+            "status": c["result"].status, "conf_served": round(c0, 4), "conf_best": round(confs[bc], 4)}
+
+
+def probe_splits(held_out: bool, per_split: int) -> dict[str, list[dict[str, Any]]]:
+    """The training-range pairs of bench/compare_models.py (rng 11), or with ``held_out`` bench/rigid.py's pairs
+    (its order of draws from its generator, so the same pairs as `bench/rigid.py --real-motions 6`)."""
+    if held_out:
+        rng = np.random.default_rng(2026)
+        splits = {}
+        if (REAL / "pairs.json").exists():
+            splits["real_3dmatch"] = real_pairs(rng, motions=0)
+            splits["real_3dmatch_moved"] = real_pairs(rng, motions=6)
+        splits["synthetic_overlap_10_30"] = synthetic_pairs(per_split, 0.1, 0.3, rng)
+        splits["synthetic_overlap_30_100"] = synthetic_pairs(per_split, 0.3, 1.01, rng)
+        return splits
+    rng = np.random.default_rng(11)
+    return {name: train_range_pairs(per_split, lo, hi, first, rng) for name, (lo, hi, first) in SPLITS.items()}
 
 
 def main() -> None:
@@ -146,18 +173,7 @@ def main() -> None:
     pipe = RegistrationPipeline.load(args.model_dir, threads=args.threads)
     if pipe.calibration is None:
         raise SystemExit(f"{args.model_dir}: no calibration.json; this probe picks by its confidence")
-    if args.held_out:                          # bench/rigid.py's order of draws from its generator, so its pairs
-        rng = np.random.default_rng(2026)
-        splits = {}
-        if (REAL / "pairs.json").exists():
-            splits["real_3dmatch"] = real_pairs(rng, motions=0)
-            splits["real_3dmatch_moved"] = real_pairs(rng, motions=6)
-        splits["synthetic_overlap_10_30"] = synthetic_pairs(args.pairs_per_split, 0.1, 0.3, rng)
-        splits["synthetic_overlap_30_100"] = synthetic_pairs(args.pairs_per_split, 0.3, 1.01, rng)
-    else:
-        rng = np.random.default_rng(11)
-        splits = {name: train_range_pairs(args.pairs_per_split, lo, hi, first, rng)
-                  for name, (lo, hi, first) in SPLITS.items()}
+    splits = probe_splits(args.held_out, args.pairs_per_split)
     out: dict[str, Any] = {"splits": {}, "per_pair": {}}
     for name, pairs in splits.items():
         rows = []
