@@ -291,6 +291,8 @@ def main() -> None:
     ap.add_argument("--depth-model-dir", type=Path, default=DEFAULT_DEPTH_MODEL_DIR,
                     help="RGB-only model of route depth, if present")
     ap.add_argument("--samples", type=int, default=40, help="synthetic held-out samples")
+    ap.add_argument("--start", type=int, default=0, help="first synthetic view: TEST_SEEDS[start] (0: the benchmark's "
+                    "40; views 0-79 took part in choices, bench/icp_methods.py; from 80 on none has)")
     ap.add_argument("--width", type=int, default=640)
     ap.add_argument("--height", type=int, default=480)
     ap.add_argument("--cloud-points", type=int, default=200_000, help="synthetic clouds resampled to this size")
@@ -326,7 +328,8 @@ def main() -> None:
 
     splits: dict[str, list[dict[str, Any]]] = {}
     print("generating synthetic samples", flush=True)
-    splits["synthetic_640x480"] = synthetic_cases(args.samples, args.width, args.height, args.cloud_points)
+    splits["synthetic_640x480"] = synthetic_cases(args.samples, args.width, args.height, args.cloud_points,
+                                                  start=args.start)
     if args.no_real:
         pass
     elif (REAL / "pairs.json").exists():
@@ -369,6 +372,7 @@ def main() -> None:
         "num_hypotheses": args.hypotheses or "server default", "ort_threads": args.threads,
         "omp_num_threads": os.environ.get("OMP_NUM_THREADS"), "image_size": [args.width, args.height],
         "cloud_points": args.cloud_points,
+        "synthetic_views": f"models.data.rgbd.TEST_SEEDS[{args.start}:{args.start + args.samples}]",
         "machine": machine(), "python": platform.python_version(),
         "load_average_at_end": load_average(),
         "command": "python bench/image_to_cloud.py " + " ".join(sys.argv[1:]),

@@ -173,7 +173,9 @@ def image_to_cloud_table(res: dict) -> str:
     notes = "; ".join(m.get("notes", []))
     rows += ["", f"`{m['command']}` — rigid model {m['rigid_model']['model_name']} {m['rigid_model']['version']}, "
              + _rgb_models(m) +
-             f"{m['image_size'][0]}x{m['image_size'][1]} images, {m['cloud_points']:,}-point synthetic clouds, "
+             f"{m['image_size'][0]}x{m['image_size'][1]} images"
+             + (f" (synthetic views {m['synthetic_views']})" if "synthetic_views" in m else "")
+             + f", {m['cloud_points']:,}-point synthetic clouds, "
              f"{m['ort_threads']} ORT thread(s), {m['machine']}. {m['criteria']}. Times: {m['time']}."
              + (f" Notes: {notes}." if notes else "")]
     return "\n".join(rows)
@@ -213,7 +215,8 @@ def replace(text: str, key: str, body: str) -> str:
 
 TABLES = (("rigid", rigid_table), ("steps", steps_table), ("scaling", scaling_table), ("trust", trust_table),
           ("load", load_table), ("reliability", reliability_table), ("nonrigid", nonrigid_table),
-          ("image_to_cloud", image_to_cloud_table), ("steps_diagnosis", steps_diagnosis_table))
+          ("image_to_cloud", image_to_cloud_table), ("image_to_cloud-fresh", image_to_cloud_table),
+          ("steps_diagnosis", steps_diagnosis_table))
 
 
 def render(text: str) -> str:
