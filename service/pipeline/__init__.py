@@ -29,6 +29,8 @@ from service.pipeline.trust import Calibration, Descriptors, trust_features
 
 MIN_SUPERPOINTS = 16
 Progress = Callable[[str, int, int], None]   # (stage, done, total); may raise to abort
+#: (refined answer T (4, 4), refine: ICP from a pose) -> the pose to answer; see RegistrationPipeline.register
+Polish = Callable[[NDArray[np.float64], Callable[[NDArray[np.float64]], NDArray[np.float64]]], NDArray[np.float64]]
 SCORE_POINTS = 20000          # fine points used to score each hypothesis
 ICP_POINTS = 50000            # fine source points used by ICP (a 2 M-point scan has ~10^5-10^6 fine points)
 ICP_TOLERANCE_VOXELS = 0.004  # ICP stops when a step moves no point by 0.4 % of the voxel (0.1 mm at 2.5 cm)
@@ -247,7 +249,7 @@ class RegistrationPipeline:
     def register(self, source: NDArray[np.floating], target: NDArray[np.floating], *, num_steps: int | None = None,
                  seed: int = 0, voxel_size: float | None = None, refine: bool = True, num_hypotheses: int = DEFAULT_HYPOTHESES,
                  progress: Progress | None = None, prior: Prior | None = None,
-                 escalate_to: int | None = ESCALATE_HYPOTHESES) -> RegistrationResult:
+                 escalate_to: int | None = ESCALATE_HYPOTHESES, polish: Polish | None = None) -> RegistrationResult:
         """(n, 3), (m, 3) metres, any frames -> RegistrationResult (transform maps source into target).
         ``prior`` (see Prior): a dof constraint and/or an initial guess with a trust region.
 
@@ -257,6 +259,10 @@ class RegistrationPipeline:
         ``escalate_to`` > K adds chains K..escalate_to-1 when the refined answer of the first K is not "ok",
         then ranks, refines and evaluates again over all of them. A prior ``init`` keeps the fitness ranking
         and K (the guess has no correspondences for the trust features).
+        ``polish(T, refine)``: a check of the refined answer T (original frames) by the caller, who knows more
+        about the source than points (image_to_cloud: the depth frame's camera); it may return another pose,
+        using ``refine`` (this request's ICP, original frames in and out). Status and confidence are those of
+        the pose it returns.
         ``progress(stage, done, total)`` is called at every stage start, every DDIM step and every RANSAC
         batch; an exception it raises (a cancelled request, a passed deadline) aborts the work there."""
         t_start = time.perf_counter()
@@ -286,8 +292,9 @@ class RegistrationPipeline:
             vs, vs_source = max(float(cfg["preprocess"]["voxel_size"]), round(spacing, 4)), "auto"
         prior = prior or Prior()
         eye3 = np.eye(3)
-        init_c = None if prior.init is None else \
-            make_transform(eye3, -c_ref) @ np.asarray(prior.init, np.float64) @ make_transform(eye3, c_src)
+        uncentre = lambda t: make_transform(eye3, c_ref) @ t @ make_transform(eye3, -c_src)  # noqa: E731
+        centre = lambda t: make_transform(eye3, -c_ref) @ t @ make_transform(eye3, c_src)    # noqa: E731
+        init_c = None if prior.init is None else centre(np.asarray(prior.init, np.float64))
         accept = None if init_c is None or prior.trust_radius is None else prior.acceptor(init_c)
         k_hyp = max(1, int(num_hypotheses))
         iters = max(MIN_RANSAC_PER_CHAIN, int(pose_cfg["ransac_iterations"]) // k_hyp)
@@ -347,6 +354,14 @@ class RegistrationPipeline:
                                            workers=self.threads, tolerance=ICP_TOLERANCE_VOXELS * vs)
                     if accept is None or accept(refined_c[None, :3, :3], refined_c[None, :3, 3])[0]:
                         transform_c = refined_c                # ICP may not leave the trust region
+            if polish is not None and refine:
+                with timer("polish"):
+                    def icp_unc(t: NDArray[np.float64]) -> NDArray[np.float64]:
+                        return uncentre(refine_icp(icp_src, ref_tree, ref_f, centre(t), float(pose_cfg["icp_max_distance"]),
+                                                   int(pose_cfg["icp_iterations"]), prior.dof, prior.gravity,
+                                                   icp_method(pose_cfg), workers=self.threads,
+                                                   tolerance=ICP_TOLERANCE_VOXELS * vs))
+                    transform_c = centre(polish(uncentre(transform_c), icp_unc))
             with timer("evaluate"):
                 fitness, rmse = fitness_rmse(src_f, ref_tree, transform_c, 2.0 * vs, self.threads)
                 top = chains[0]
@@ -369,8 +384,6 @@ class RegistrationPipeline:
             src_idx = _input_index(src, corr[:, 0], src_tree)
             ref_idx = _input_index(ref, corr[:, 1], ref_tree)
             reasons = self.calibration.reasons(trust_f) if self.calibration and status not in (None, "ok") else []
-        eye = np.eye(3)
-        uncentre = lambda t: make_transform(eye, c_ref) @ t @ make_transform(eye, -c_src)  # noqa: E731
         timer.ms["total"] = round((time.perf_counter() - t_start) * 1000.0, 2)
         return RegistrationResult(
             transformation=uncentre(transform_c),

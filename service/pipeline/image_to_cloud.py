@@ -37,29 +37,31 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from service.errors import BadInput, ModelContractError
-from service.pipeline import (DEFAULT_HYPOTHESES, ESCALATE_HYPOTHESES, Progress, RegistrationPipeline,
+from service.pipeline import (DEFAULT_HYPOTHESES, ESCALATE_HYPOTHESES, Polish, Progress, RegistrationPipeline,
                               RegistrationResult, _input_index, prepare_checked)
 from service.pipeline.ddim import DdimSchedule
 from service.pipeline.sampler import sample
 from service.pipeline.images import Intrinsics
 from service.pipeline.manifest import ModelManifest
 from service.pipeline.mono_depth import MonoDepthModel
-from service.pipeline.pose import fitness_rmse, make_transform, scale_icp
+from service.pipeline.pose import fitness_rmse, make_transform, rigid_inverse, scale_icp
 from service.pipeline.preprocess import voxel_downsample
 from service.pipeline.preprocess import CloudInputs
+from service.pipeline.visibility import DepthView, slide_refine
 
 log = logging.getLogger("diffreg")
 F64 = NDArray[np.float64]
 
 MAX_DEPTH_POINTS = 100_000     # back-projected depth pixels handed to the rigid pipeline
 DEPTH_INVALID = (0, 65535)     # 0: no return; 65535: saturated / invalid in 7-Scenes and many Kinect dumps
+VISIBILITY_FRAME_VOXEL = 0.05  # m: the depth frame's subsample that finds its least-constrained direction
 INLIER_PX_PER_WIDTH = 0.05     # RGB-D inlier gate: 5 % of the image width (32 px at 640; one 8-px patch at 160)
 PNP_DEFAULTS = {"min_confidence": 0.05, "reprojection_px": 8.0, "ransac_iterations": 2000, "refine_iterations": 10}
 BACKBONE_INPUTS = ("image", "img_pixels", "cloud_patch_feats", "cloud_point_feats", "cloud_points_c",
@@ -221,12 +223,27 @@ class ImageToCloudResult:
     model: dict[str, str]                # the model that answered (rigid for RGB-D, i2c / depth for RGB only)
     route: str = "rgbd"                  # rgbd | depth (lifted RGB only) | matching (2-D / 3-D matches + PnP)
     depth_scale_correction: float | None = None   # route depth: factor applied to the predicted depth
+    visibility_shift_m: float | None = None  # RGB-D: how far the depth-frame check moved the camera (0: kept)
     fitness: float | None = None         # RGB-D: of the depth cloud on the cloud (rigid mode's semantics)
     inlier_rmse: float | None = None
     status: str | None = None            # RGB-D: the rigid calibration's; RGB only: "failed" without a pose
     confidence: float | None = None
     timings_ms: dict[str, float] = field(default_factory=dict)
     trust_reasons: list[dict[str, Any]] = field(default_factory=list)   # RGB-D: the rigid answer's
+
+
+def _visibility_polish(view: DepthView, pts: F64, cloud: F64, slid: list[float]) -> Polish:
+    """The rigid pipeline's ``polish`` hook for an RGB-D request (source = depth frame, target = cloud): the
+    answer checked against the camera's view (``visibility.slide_refine``); each shift taken is appended to
+    ``slid``."""
+    frame = voxel_downsample(pts, VISIBILITY_FRAME_VOXEL).astype(np.float64)
+
+    def polish(t_cam_to_cloud: F64, icp: Callable[[F64], F64]) -> F64:
+        t, moved = slide_refine(view, frame, cloud, rigid_inverse(t_cam_to_cloud),
+                                lambda t_c2cam: rigid_inverse(icp(rigid_inverse(t_c2cam))))
+        slid.append(moved)
+        return rigid_inverse(t)
+    return polish
 
 
 def _model_ref(manifest: ModelManifest) -> dict[str, str]:
@@ -324,6 +341,9 @@ class ImageToCloudPipeline:
         self.rigid = rigid
         self.i2c = i2c
         self.mono = mono
+        # RGB-D: check the answer against the camera's own view (service.pipeline.visibility). Off: on held-out
+        # views it lost more answers than it rescued (bench/rgbd_visibility.py: +3 / -4 and +0 / -2 of 120)
+        self.visibility = False
         rgb = mono if mono is not None else i2c
         self.manifest = rigid.manifest if rgb is None else rgb.manifest   # what /models shows for the mode
 
@@ -391,24 +411,31 @@ class ImageToCloudPipeline:
         ms = {"backproject": round((time.perf_counter() - t0) * 1000.0, 2)}
         if len(pts) < 3:
             raise BadInput(f"depth: only {len(pts)} valid pixels", field="depth")
+        view = DepthView(depth.astype(np.float64) / float(depth_scale), k.fx, k.fy, k.cx, k.cy)
+        for bad in DEPTH_INVALID:
+            view.depth_m[depth == bad] = 0.0
         return self._lifted_register(image, cloud, k, pts, pix, num_steps, seed, num_hypotheses, refine, voxel_size,
-                                     tick, escalate_to, ms, t0, None)
+                                     tick, escalate_to, ms, t0, None, view if self.visibility else None)
 
     def _lifted_register(self, image: NDArray[np.uint8], cloud: F64, k: Intrinsics, pts: F64, pix: F64,
                          num_steps: int | None, seed: int, num_hypotheses: int, refine: bool,
                          voxel_size: float | None, tick: Progress, escalate_to: int | None, ms: dict[str, float],
-                         t0: float, mono: MonoDepthModel | None) -> ImageToCloudResult:
+                         t0: float, mono: MonoDepthModel | None, view: DepthView | None = None
+                         ) -> ImageToCloudResult:
         """Camera-frame points ``pts`` (n, 3) seen at ``pix`` (n, 2) (uploaded image pixels) -> the rigid
         registration onto the cloud -> the result. ``mono``: the points are a predicted depth (route "depth"):
-        their scale is corrected by ``pose.scale_icp`` after the registration."""
+        their scale is corrected by ``pose.scale_icp`` after the registration. ``view``: the measured depth
+        frame; the rigid answer is then checked against it (``visibility.slide_refine``) before its status."""
         h, w = image.shape[:2]
         coarse = tuple(LIFT["coarse_scales"]) if mono is not None else (1.0,)
+        slid: list[float] = []                 # the visibility check's shift, per rigid answer it checked
+        polish = None if view is None else _visibility_polish(view, pts, cloud, slid)
 
         def register(c: float) -> RegistrationResult:
             try:
                 return self.rigid.register(pts * c, cloud, num_steps=num_steps, seed=seed, voxel_size=voxel_size,
                                            refine=refine, num_hypotheses=num_hypotheses, progress=tick,
-                                           escalate_to=escalate_to if len(coarse) == 1 else None)
+                                           escalate_to=escalate_to if len(coarse) == 1 else None, polish=polish)
             except BadInput as e:                                          # name the upload it came from
                 if e.field == "source":
                     what, fld = ("depth (back-projected):", "depth") if mono is None else \
@@ -459,7 +486,7 @@ class ImageToCloudPipeline:
             model=_model_ref(self.rigid.manifest if mono is None else mono.manifest),
             fitness=fitness, inlier_rmse=rmse, status=r.status, confidence=r.confidence,
             trust_reasons=r.trust_reasons, timings_ms=ms, route="rgbd" if mono is None else "depth",
-            depth_scale_correction=scale)
+            depth_scale_correction=scale, visibility_shift_m=slid[-1] if slid else None)
 
     # ---------------------------------------------------------------------------------------------- RGB lifted
     def _rgb_lifted(self, image: NDArray[np.uint8], cloud: F64, k: Intrinsics, num_steps: int | None, seed: int,

@@ -25,6 +25,14 @@ def make_transform(r: F64, t: F64) -> F64:
     return out
 
 
+def rigid_inverse(t: F64) -> F64:
+    """Inverse of a rigid (4, 4) transform: [R^T, -R^T t]."""
+    out = np.eye(4)
+    out[:3, :3] = t[:3, :3].T
+    out[:3, 3] = -t[:3, :3].T @ t[:3, 3]
+    return out
+
+
 def apply_transform(transform: F64, points: NDArray[np.floating]) -> F64:
     """(4, 4), (n, 3) -> (n, 3) float64."""
     return points.astype(np.float64) @ transform[:3, :3].T + transform[:3, 3]

@@ -219,7 +219,7 @@ def test_http_rgbd_answer_shape(client, sample):
     ms = body["timings_ms"]
     assert {"backproject", "preprocess", "backbone", "chains", "denoise", "pose", "total"} <= set(ms)
     # total is wall time: the stages plus the chains' wall time, not their (overlapping) per-chain sums
-    staged = sum(ms[k] for k in ("backproject", "preprocess", "backbone", "chains", "refine", "evaluate",
+    staged = sum(ms[k] for k in ("backproject", "preprocess", "backbone", "chains", "refine", "polish", "evaluate",
                                  "correspondences") if k in ms)
     assert staged <= ms["total"] + 1.0 and ms["total"] < staged + 50.0
     assert set(body["num_superpoints"]) == {"depth", "cloud"}
@@ -365,3 +365,23 @@ def test_rgbd_answer_carries_the_rigid_trust_reasons():
     from service.schemas import image_to_cloud_response
     body = image_to_cloud_response(r, "req")
     assert body["trust_reasons"] == r.trust_reasons and body["status"] == r.status
+
+
+@pytest.mark.skipif(not (TRAINED / "manifest.json").is_file(), reason="trained rigid model not in artifacts/")
+def test_visibility_check_runs_only_when_switched_on_and_keeps_a_right_answer():
+    """The RGB-D visibility check (off by default: bench/rgbd_visibility.py) checks the rigid answer through the
+    rigid pipeline's polish hook; on a view the model registers it keeps the pose within the 0.1 m criterion."""
+    from models.data.rgbd import TEST_SEEDS, make_rgbd_sample
+    from service.pipeline import RegistrationPipeline
+    s = make_rgbd_sample(TEST_SEEDS[2], 320, 240)
+    k = Intrinsics(s.K[0, 0], s.K[1, 1], s.K[0, 2], s.K[1, 2])
+    pipe = ImageToCloudPipeline(RegistrationPipeline.load(TRAINED, threads=1))
+    assert pipe.visibility is False
+    off = pipe.register(s.image, s.cloud, k, s.depth, 1000.0, num_hypotheses=1)
+    assert off.visibility_shift_m is None and "polish" not in off.timings_ms
+    pipe.visibility = True
+    on = pipe.register(s.image, s.cloud, k, s.depth, 1000.0, num_hypotheses=1)
+    assert on.visibility_shift_m is not None and on.visibility_shift_m >= 0.0 and "polish" in on.timings_ms
+    gt, est = s.T_cloud_to_camera, on.transformation
+    diff = (s.cloud @ est[:3, :3].T + est[:3, 3]) - (s.cloud @ gt[:3, :3].T + gt[:3, 3])
+    assert float(np.sqrt((diff ** 2).sum(1).mean())) < 0.1

@@ -105,3 +105,25 @@ def test_http_init_in_multipart_and_bad_priors(client, clouds):
 def clouds(golden_dir):
     case = np.load(golden_dir / "case_000.npz")
     return case["src"], case["ref"]
+
+
+def test_polish_hook_answers_with_the_pose_it_returns(golden_dir, rng):
+    """RegistrationPipeline.register(polish=...): the caller's check sees the refined answer in the original
+    frames, may call the request's ICP, and the answer (fitness, status) is that of the pose it returns."""
+    from service.pipeline import RegistrationPipeline
+    pipe = RegistrationPipeline.load(golden_dir, threads=1)
+    src = rng.uniform(-1, 1, (3000, 3)) * [2.0, 1.5, 0.4] + [5.0, -3.0, 1.0]    # far from the origin: frames matter
+    truth = make_transform(np.eye(3), np.array([0.3, -0.2, 0.1]))
+    ref = apply_transform(truth, src)
+    seen, far = [], make_transform(np.eye(3), np.array([50.0, 0.0, 0.0]))
+
+    def polish(t, icp):
+        seen.append((t.copy(), icp(truth)))
+        return far
+    r = pipe.register(src, ref, num_hypotheses=1, escalate_to=None, polish=polish)
+    assert len(seen) == 1 and "polish" in r.timings_ms
+    np.testing.assert_allclose(r.transformation, far, atol=1e-9)
+    assert r.fitness == 0.0                                          # nothing of the source lands on the target
+    np.testing.assert_allclose(seen[0][1], truth, atol=0.02)         # ICP from the truth stays there (original frames)
+    plain = pipe.register(src, ref, num_hypotheses=1, escalate_to=None)
+    np.testing.assert_allclose(seen[0][0], plain.transformation, atol=1e-9)   # it saw the answer it would give
