@@ -27,6 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
+from service.pipeline.pose import apply_transform
 from service.pipeline.preprocess import knn_indices, pca_frames
 
 F64 = NDArray[np.float64]
@@ -123,10 +124,6 @@ def view_sample(view: DepthView, cloud_cam: F64, rng_seed: int = 0) -> F64:
     return pts
 
 
-def apply(t: F64, pts: F64) -> F64:
-    return pts @ t[:3, :3].T + t[:3, 3]
-
-
 def slide_refine(view: DepthView, frame_pts: F64, cloud: F64, t_cloud_to_camera: F64,
                  refine: Callable[[F64], F64]) -> tuple[F64, float]:
     """The RGB-D answer checked against the camera's own view: frame_pts (n, 3) the back-projected depth (camera
@@ -137,7 +134,7 @@ def slide_refine(view: DepthView, frame_pts: F64, cloud: F64, t_cloud_to_camera:
     pose and the caller's ICP of it are scored again (ICP may slide back along the free direction, which is
     why the unrefined shift is kept as a choice), and the better replaces the answer only if it beats the
     answer's score by SLIDE_MIN_GAIN of the points scored."""
-    sample = view_sample(view, apply(t_cloud_to_camera, cloud))
+    sample = view_sample(view, apply_transform(t_cloud_to_camera, cloud))
     if len(sample) == 0:
         return t_cloud_to_camera, 0.0
     direction, _ = slide_direction(frame_pts, sample)
@@ -147,8 +144,8 @@ def slide_refine(view: DepthView, frame_pts: F64, cloud: F64, t_cloud_to_camera:
     shifted = t_cloud_to_camera.copy()
     shifted[:3, 3] += shift * direction
     inv0 = np.linalg.inv(t_cloud_to_camera)
-    scored = [(visibility_score(view, apply(t @ inv0, sample)), k, t)          # t @ inv0: old -> new camera frame
-              for k, t in enumerate((refine(shifted), shifted))]
+    scored = [(visibility_score(view, apply_transform(t @ inv0, sample)), -k, t)   # t @ inv0: old -> new camera
+              for k, t in enumerate((refine(shifted), shifted))]                     # frame; a tie keeps the ICP'd
     score, _, moved = max(scored, key=lambda x: x[:2])
     if score - at0 < SLIDE_MIN_GAIN * len(sample):
         return t_cloud_to_camera, 0.0
