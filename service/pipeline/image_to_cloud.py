@@ -411,11 +411,13 @@ class ImageToCloudPipeline:
         ms = {"backproject": round((time.perf_counter() - t0) * 1000.0, 2)}
         if len(pts) < 3:
             raise BadInput(f"depth: only {len(pts)} valid pixels", field="depth")
-        view = DepthView(depth.astype(np.float64) / float(depth_scale), k.fx, k.fy, k.cx, k.cy)
-        for bad in DEPTH_INVALID:
-            view.depth_m[depth == bad] = 0.0
+        view = None
+        if self.visibility:
+            view = DepthView(depth.astype(np.float64) / float(depth_scale), k.fx, k.fy, k.cx, k.cy)
+            for bad in DEPTH_INVALID:
+                view.depth_m[depth == bad] = 0.0
         return self._lifted_register(image, cloud, k, pts, pix, num_steps, seed, num_hypotheses, refine, voxel_size,
-                                     tick, escalate_to, ms, t0, None, view if self.visibility else None)
+                                     tick, escalate_to, ms, t0, None, view)
 
     def _lifted_register(self, image: NDArray[np.uint8], cloud: F64, k: Intrinsics, pts: F64, pix: F64,
                          num_steps: int | None, seed: int, num_hypotheses: int, refine: bool,
