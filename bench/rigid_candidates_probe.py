@@ -160,6 +160,14 @@ def probe_splits(held_out: bool, per_split: int) -> dict[str, list[dict[str, Any
     return {name: train_range_pairs(per_split, lo, hi, first, rng) for name, (lo, hi, first) in SPLITS.items()}
 
 
+def calibrated_pipeline(model_dir: Path, threads: int, why: str) -> RegistrationPipeline:
+    """The rigid pipeline of ``model_dir``; exits when it has no calibration (the probes judge by it)."""
+    pipe = RegistrationPipeline.load(model_dir, threads=threads)
+    if pipe.calibration is None:
+        raise SystemExit(f"{model_dir}: no calibration.json; {why}")
+    return pipe
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--model-dir", type=Path, default=DEFAULT_MODEL_DIR)
@@ -170,9 +178,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "rigid_candidates_probe.json")
     args = ap.parse_args()
-    pipe = RegistrationPipeline.load(args.model_dir, threads=args.threads)
-    if pipe.calibration is None:
-        raise SystemExit(f"{args.model_dir}: no calibration.json; this probe picks by its confidence")
+    pipe = calibrated_pipeline(args.model_dir, args.threads, "this probe picks by its confidence")
     splits = probe_splits(args.held_out, args.pairs_per_split)
     out: dict[str, Any] = {"splits": {}, "per_pair": {}}
     for name, pairs in splits.items():

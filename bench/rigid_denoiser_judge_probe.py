@@ -38,7 +38,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench.common import run_meta, write_results  # noqa: E402
-from bench.rigid_candidates_probe import TOP, Judge, candidates, probe_splits  # noqa: E402
+from bench.rigid_candidates_probe import TOP, Judge, calibrated_pipeline, candidates, probe_splits  # noqa: E402
 from bench.rigid_symmetry_probe import ok  # noqa: E402
 from service.pipeline import RegistrationPipeline  # noqa: E402
 from service.pipeline.ddim import rigid_noise  # noqa: E402
@@ -132,9 +132,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "rigid_denoiser_judge_probe.json")
     args = ap.parse_args()
-    pipe = RegistrationPipeline.load(args.model_dir, threads=args.threads)
-    if pipe.calibration is None:
-        raise SystemExit(f"{args.model_dir}: no calibration.json; this probe compares with its confidence")
+    pipe = calibrated_pipeline(args.model_dir, args.threads, "this probe compares with its confidence")
     out: dict[str, Any] = {"splits": {}, "per_pair": {}}
     for name, pairs in probe_splits(args.held_out, args.pairs_per_split).items():
         rows = []

@@ -338,6 +338,12 @@ class RegistrationPipeline:
             outs = _map(run_chain, first, min(self.chain_workers, len(first)))
         hyps: list[Hypothesis] = [o[0] for o in outs]
         k_final = max(k_hyp, int(escalate_to or 0))
+        icp_src = src_f[::max(1, -(-len(src_f) // ICP_POINTS))]
+
+        def icp(t_c: NDArray[np.float64]) -> NDArray[np.float64]:            # the refinement, re-centred frames
+            return refine_icp(icp_src, ref_tree, ref_f, t_c, float(pose_cfg["icp_max_distance"]),
+                              int(pose_cfg["icp_iterations"]), prior.dof, prior.gravity, icp_method(pose_cfg),
+                              workers=self.threads, tolerance=ICP_TOLERANCE_VOXELS * vs)
         while True:                    # once, or twice when the answer of the first K chains is not "ok"
             with timer("rank"):
                 ranked = self._rank(hyps, src, src_f, ref_f, src_tree, ref_tree, vs, score_pts, init_c, desc)
@@ -348,20 +354,12 @@ class RegistrationPipeline:
             if refine:
                 tick("refine", 0, 1)
                 with timer("refine"):
-                    icp_src = src_f[::max(1, -(-len(src_f) // ICP_POINTS))]
-                    refined_c = refine_icp(icp_src, ref_tree, ref_f, transform_c, float(pose_cfg["icp_max_distance"]),
-                                           int(pose_cfg["icp_iterations"]), prior.dof, prior.gravity, icp_method(pose_cfg),
-                                           workers=self.threads, tolerance=ICP_TOLERANCE_VOXELS * vs)
+                    refined_c = icp(transform_c)
                     if accept is None or accept(refined_c[None, :3, :3], refined_c[None, :3, 3])[0]:
                         transform_c = refined_c                # ICP may not leave the trust region
-            if polish is not None and refine:
-                with timer("polish"):
-                    def icp_unc(t: NDArray[np.float64]) -> NDArray[np.float64]:
-                        return uncentre(refine_icp(icp_src, ref_tree, ref_f, centre(t), float(pose_cfg["icp_max_distance"]),
-                                                   int(pose_cfg["icp_iterations"]), prior.dof, prior.gravity,
-                                                   icp_method(pose_cfg), workers=self.threads,
-                                                   tolerance=ICP_TOLERANCE_VOXELS * vs))
-                    transform_c = centre(polish(uncentre(transform_c), icp_unc))
+                if polish is not None:
+                    with timer("polish"):
+                        transform_c = centre(polish(uncentre(transform_c), lambda t: uncentre(icp(centre(t)))))
             with timer("evaluate"):
                 fitness, rmse = fitness_rmse(src_f, ref_tree, transform_c, 2.0 * vs, self.threads)
                 top = chains[0]

@@ -80,15 +80,21 @@ LIFT = {"coarse_scales": (1.0,),        # the lifted cloud is registered at each
 
 # ------------------------------------------------------------------------------------------------- geometry
 
+def valid_depth(depth: NDArray[np.integer]) -> NDArray[np.bool_]:
+    """Pixels with a measurement (none of the DEPTH_INVALID codes): (h, w) -> (h, w) bool."""
+    valid = np.ones(depth.shape, dtype=bool)
+    for bad in DEPTH_INVALID:
+        valid &= depth != bad
+    return valid
+
+
 def backproject(depth: NDArray[np.integer], k: Intrinsics, depth_scale: float,
                 max_points: int = MAX_DEPTH_POINTS) -> tuple[F64, F64]:
     """Valid depth pixels -> camera-frame points (n, 3) metres and their pixels (n, 2) as (u, v).
 
     z = depth / depth_scale; x = (u - cx) / fx z; y = (v - cy) / fy z. When more than ``max_points`` pixels
     are valid, a regular pixel grid (every s-th row and column) keeps the subsample spread over the image."""
-    valid = np.ones(depth.shape, dtype=bool)
-    for bad in DEPTH_INVALID:
-        valid &= depth != bad
+    valid = valid_depth(depth)
     n = int(valid.sum())
     s = max(1, math.ceil(math.sqrt(n / max_points))) if max_points > 0 else 1
     if s > 1:
@@ -413,9 +419,7 @@ class ImageToCloudPipeline:
             raise BadInput(f"depth: only {len(pts)} valid pixels", field="depth")
         view = None
         if self.visibility:
-            view = DepthView(depth.astype(np.float64) / float(depth_scale), k.fx, k.fy, k.cx, k.cy)
-            for bad in DEPTH_INVALID:
-                view.depth_m[depth == bad] = 0.0
+            view = DepthView(np.where(valid_depth(depth), depth / float(depth_scale), 0.0), k)
         return self._lifted_register(image, cloud, k, pts, pix, num_steps, seed, num_hypotheses, refine, voxel_size,
                                      tick, escalate_to, ms, t0, None, view)
 

@@ -27,7 +27,8 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from service.pipeline.pose import apply_transform
+from service.pipeline.images import Intrinsics
+from service.pipeline.pose import apply_transform, rigid_inverse
 from service.pipeline.preprocess import knn_indices, pca_frames
 
 F64 = NDArray[np.float64]
@@ -47,21 +48,21 @@ OVERLAP_M = 0.05                   # frame points with a cloud point this close 
 
 @dataclass(frozen=True)
 class DepthView:
-    """A depth frame for visibility tests: depth in metres ((h, w), 0 = no measurement) and pinhole intrinsics."""
+    """A depth frame for visibility tests: depth in metres ((h, w), 0 = no measurement) and its intrinsics."""
     depth_m: F64
-    fx: float
-    fy: float
-    cx: float
-    cy: float
+    k: Intrinsics
+
+    def pixels(self, pts_cam: F64) -> tuple[F64, F64]:
+        """Camera-frame points (n, 3) in front of the camera (z > NEAR_M) -> their (u, v), unrounded."""
+        z = pts_cam[:, 2]
+        return self.k.fx * pts_cam[:, 0] / z + self.k.cx, self.k.fy * pts_cam[:, 1] / z + self.k.cy
 
     def lookup(self, pts_cam: F64) -> tuple[F64, F64]:
         """Camera-frame points (n, 3) -> (their z, the measured depth at their pixel) for those that project
         onto a measured pixel in front of the camera."""
-        z = pts_cam[:, 2]
-        front = z > NEAR_M
-        p, z = pts_cam[front], z[front]
-        u = np.round(self.fx * p[:, 0] / z + self.cx).astype(np.int64)
-        v = np.round(self.fy * p[:, 1] / z + self.cy).astype(np.int64)
+        p = pts_cam[pts_cam[:, 2] > NEAR_M]
+        z = p[:, 2]
+        u, v = (np.round(c).astype(np.int64) for c in self.pixels(p))
         h, w = self.depth_m.shape
         inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
         d = self.depth_m[v[inside], u[inside]]
@@ -81,12 +82,11 @@ def visibility_score(view: DepthView, pts_cam: F64) -> float:
     return float(on - FRONT_WEIGHT * front)
 
 
-def slide_direction(frame_pts: F64, cloud_cam: F64, cloud_tree: cKDTree | None = None) -> tuple[F64, float]:
+def slide_direction(frame_pts: F64, cloud_cam: F64) -> tuple[F64, float]:
     """The translation a point-to-plane fit of the frame (camera-frame points (n, 3)) onto the cloud (already
     in the camera frame) constrains least: the eigenvector of the smallest eigenvalue of sum(n n^T) over the
     frame's normals where the two overlap -> (unit vector (3,), smallest / largest eigenvalue)."""
-    tree = cloud_tree or cKDTree(cloud_cam)
-    d, _ = tree.query(frame_pts, k=1, distance_upper_bound=OVERLAP_M)
+    d, _ = cKDTree(cloud_cam).query(frame_pts, k=1, distance_upper_bound=OVERLAP_M)
     pts = frame_pts[np.isfinite(d)]
     if len(pts) < NORMAL_K + 1:
         return np.zeros(3), 1.0
@@ -112,13 +112,10 @@ def slide_search(view: DepthView, cloud_cam: F64, direction: F64) -> tuple[float
 def view_sample(view: DepthView, cloud_cam: F64, rng_seed: int = 0) -> F64:
     """The cloud points (camera frame) a slide could bring into view: in front of the camera and projecting
     within the image widened by a quarter on each side, at most VIS_POINTS of them (a fixed random sample)."""
-    z = cloud_cam[:, 2]
-    ok = z > NEAR_M
+    pts = cloud_cam[cloud_cam[:, 2] > NEAR_M]
     h, w = view.depth_m.shape
-    u = view.fx * cloud_cam[:, 0] / np.where(ok, z, 1.0) + view.cx
-    v = view.fy * cloud_cam[:, 1] / np.where(ok, z, 1.0) + view.cy
-    ok &= (u > -0.25 * w) & (u < 1.25 * w) & (v > -0.25 * h) & (v < 1.25 * h)
-    pts = cloud_cam[ok]
+    u, v = view.pixels(pts)
+    pts = pts[(u > -0.25 * w) & (u < 1.25 * w) & (v > -0.25 * h) & (v < 1.25 * h)]
     if len(pts) > VIS_POINTS:
         pts = pts[np.random.default_rng(rng_seed).choice(len(pts), VIS_POINTS, replace=False)]
     return pts
@@ -143,7 +140,7 @@ def slide_refine(view: DepthView, frame_pts: F64, cloud: F64, t_cloud_to_camera:
         return t_cloud_to_camera, 0.0
     shifted = t_cloud_to_camera.copy()
     shifted[:3, 3] += shift * direction
-    inv0 = np.linalg.inv(t_cloud_to_camera)
+    inv0 = rigid_inverse(t_cloud_to_camera)
     scored = [(visibility_score(view, apply_transform(t @ inv0, sample)), -k, t)   # t @ inv0: old -> new camera
               for k, t in enumerate((refine(shifted), shifted))]                     # frame; a tie keeps the ICP'd
     score, _, moved = max(scored, key=lambda x: x[:2])

@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from service.pipeline.images import Intrinsics
 from service.pipeline.pose import make_transform
 from service.pipeline.visibility import (SLIDE_STEP_M, DepthView, slide_direction, slide_refine, visibility_counts,
                                          visibility_score)
 
 W, H, F = 160, 120, 80.0                  # wide view: +-45 degrees across
+K = Intrinsics(F, F, W / 2, H / 2)
 
 
 def corridor(rng: np.random.Generator, pillar: bool) -> np.ndarray:
@@ -32,24 +34,24 @@ def render(points: np.ndarray) -> DepthView:
     depth = np.full((H, W), np.inf)
     np.minimum.at(depth, (v[ok], u[ok]), p[ok, 2])
     depth[~np.isfinite(depth)] = 0.0
-    return DepthView(depth, F, F, W / 2, H / 2)
+    return DepthView(depth, K)
 
 
 def frame_points(view: DepthView) -> np.ndarray:
     v, u = np.nonzero(view.depth_m > 0)
     z = view.depth_m[v, u]
-    return np.c_[(u - view.cx) / view.fx * z, (v - view.cy) / view.fy * z, z]
+    return np.c_[(u - K.cx) / K.fx * z, (v - K.cy) / K.fy * z, z]
 
 
 def test_counts_on_front_and_behind():
-    view = DepthView(np.full((H, W), 2.0), F, F, W / 2, H / 2)            # a wall 2 m ahead fills the view
+    view = DepthView(np.full((H, W), 2.0), K)            # a wall 2 m ahead fills the view
     on = np.c_[np.zeros(10), np.zeros(10), np.full(10, 2.03)]             # within 5 cm + 2 %
     front = np.c_[np.zeros(4), np.zeros(4), np.full(4, 1.0)]              # where the camera saw through
     behind = np.c_[np.zeros(3), np.zeros(3), np.full(3, 3.0)]             # hidden: no evidence
     outside = np.array([[5.0, 0.0, 2.0], [0.0, 0.0, -1.0]])               # out of the image, behind the camera
     assert visibility_counts(view, np.concatenate([on, front, behind, outside])) == (10, 4, 17)
     assert visibility_score(view, np.concatenate([on, front])) == 10 - 10.0 * 4
-    blind = DepthView(np.zeros((H, W)), F, F, W / 2, H / 2)               # no measurement anywhere
+    blind = DepthView(np.zeros((H, W)), K)               # no measurement anywhere
     assert visibility_counts(blind, on) == (0, 0, 0)
 
 
