@@ -301,6 +301,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads (and OMP for Open3D)")
     ap.add_argument("--no-open3d", action="store_true")
     ap.add_argument("--no-real", action="store_true", help="synthetic split only")
+    ap.add_argument("--max-superpoints", type=int, default=None, help="a probe: the rigid model (RGB-D path) run "
+                    "with this superpoint cap per cloud instead of its manifest's (bench/rigid_superpoints_probe.py)")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "image_to_cloud.json")
     args = ap.parse_args()
 
@@ -315,6 +317,8 @@ def main() -> None:
     client = make_client(rigid_dir, i2c_dir, args.threads, depth_dir=depth_dir)
     client.__enter__()                                                     # runs the lifespan (loads the models)
     models = client.get("/models").json()
+    if args.max_superpoints is not None:                                   # the RGB-D path's rigid pipeline
+        client.app.state.pipeline.config["preprocess"]["max_superpoints"] = args.max_superpoints
     methods: dict[str, Callable[[dict[str, Any]], dict[str, Any]]] = {
         "diffreg_rgbd": run_diffreg(client, True, args.hypotheses)}
     if depth_dir is not None:
@@ -371,7 +375,7 @@ def main() -> None:
                                                        for k in ("model_name", "version")},
         "num_hypotheses": args.hypotheses or "server default", "ort_threads": args.threads,
         "omp_num_threads": os.environ.get("OMP_NUM_THREADS"), "image_size": [args.width, args.height],
-        "cloud_points": args.cloud_points,
+        "cloud_points": args.cloud_points, "max_superpoints": args.max_superpoints or "manifest",
         "synthetic_views": f"models.data.rgbd.TEST_SEEDS[{args.start}:{args.start + args.samples}]",
         "machine": machine(), "python": platform.python_version(),
         "load_average_at_end": load_average(),

@@ -43,10 +43,12 @@ def main() -> None:
     ap.add_argument("--no-open3d", action="store_true")
     ap.add_argument("--one-shot", choices=("none", "escalation", "pooled"), default="none",
                     help="the one-shot hypothesis (DIFFREG_ONE_SHOT); default none, as served")
+    ap.add_argument("--second-look", choices=("none", "swap"), default="none",
+                    help="the second look for answers not ok (DIFFREG_SECOND_LOOK); default none, as served")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "trust.json")
     args = ap.parse_args()
     pipe = RegistrationPipeline.load(args.model_dir, threads=args.threads)
-    pipe.one_shot = args.one_shot
+    pipe.one_shot, pipe.second_look = args.one_shot, args.second_look
     if pipe.calibration is None:
         sys.exit(f"{args.model_dir} has no calibration.json: run export/calibrate.py first")
     if pipe.calibration_mismatch():

@@ -55,6 +55,9 @@ def main() -> None:
     ap.add_argument("--one-shot", choices=("none", "escalation", "pooled"), default="none",
                     help="collect the answers of a pipeline with the one-shot hypothesis (serve it with the same "
                          "DIFFREG_ONE_SHOT); default none, as served")
+    ap.add_argument("--second-look", choices=("none", "swap"), default="none",
+                    help="collect the answers of a pipeline with the second look (DIFFREG_SECOND_LOOK); it decides "
+                         "by a calibration's confidence, so it needs --collect-with; default none, as served")
     ap.add_argument("--l2", type=float, default=1e-2, help="L2 penalty of the logistic regression")
     ap.add_argument("--folds", type=int, default=5, help="folds (by scene) for Platt scaling and the thresholds")
     ap.add_argument("--collect-with", type=Path, default=None,
@@ -111,6 +114,9 @@ def collect(args: argparse.Namespace) -> tuple[list[dict], dict]:
     collect_cal = Calibration.load(args.collect_with) if args.collect_with is not None else None
     pipe = RegistrationPipeline(ModelManifest.load(args.model_dir), args.threads, collect_cal)
     pipe.one_shot = args.one_shot
+    pipe.second_look = args.second_look
+    if pipe.second_look and collect_cal is None:
+        raise SystemExit("--second-look swap needs --collect-with (the second look compares calibrated confidences)")
     rng = np.random.default_rng(7)
     pairs = trust_pairs(range(args.first_seed, TRAIN_SEEDS.stop), args.pairs, args.non_overlap, rng)
     rows, labels = [], []
@@ -123,7 +129,7 @@ def collect(args: argparse.Namespace) -> tuple[list[dict], dict]:
             "correct": int(sum(labels)), "first_scene_seed": args.first_seed,
             "seed_range": "training (models.data.synthetic.TRAIN_SEEDS)", "model_version": pipe.manifest.version,
             "icp_method": icp_method(pipe.config["pose"]),
-            "one_shot": args.one_shot,
+            "one_shot": args.one_shot, "second_look": args.second_look,
             "collected_with": None if collect_cal is None else {
                 "thresholds": collect_cal.thresholds, "fit_on": collect_cal.meta.get("command")},
             "command": "python export/calibrate.py " + " ".join(sys.argv[1:]), "fit_seconds": round(time.time() - t0)}

@@ -73,9 +73,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         app.state.pipeline = RegistrationPipeline.load(settings.model_dir, settings.ort_threads)  # raises on mismatch
         app.state.pipeline.one_shot = settings.one_shot
+        app.state.pipeline.second_look = settings.second_look
         mismatch = app.state.pipeline.calibration_mismatch()
         if mismatch:
-            log.warning(f"DIFFREG_ONE_SHOT={settings.one_shot}: {mismatch}")
+            log.warning(f"DIFFREG_ONE_SHOT={settings.one_shot}, DIFFREG_SECOND_LOOK={settings.second_look}: {mismatch}")
         log.info(f"model {app.state.pipeline.manifest.model_name} {app.state.pipeline.manifest.version} "
                  f"loaded from {settings.model_dir}")
         nr_dir = settings.nonrigid_model_dir

@@ -171,6 +171,9 @@ class RegisterResponse(BaseModel):
                                   "whether the init itself was the best-supported answer")
     step_transformations: list[list[list[float]]] | None = Field(
         None, description="pose read off x_t at each DDIM step (with return_steps=true)")
+    second_look: str | None = Field(None, description="only with DIFFREG_SECOND_LOOK=swap, when the first answer was "
+                                    "not ok: kept (the first answer) or taken (the second look's, target to source, "
+                                    "inverted; its status and confidence)")
     timings_ms: dict[str, float]
     model: ModelRef
     request_id: str
@@ -275,6 +278,7 @@ def register_response(result: "RegistrationResult", model: dict[str, str], reque
         trust_features={k: round(v, 6) for k, v in result.trust_features.items()}, prior=result.prior,
         trust_reasons=result.trust_reasons,
         step_transformations=[t.tolist() for t in result.step_transformations] if return_steps else None,
+        second_look=result.second_look,
         timings_ms=result.timings_ms,
         model=model,
         request_id=request_id,

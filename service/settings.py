@@ -50,6 +50,9 @@ class Settings(BaseSettings):
                           "one-shot plan (no denoiser) as one more hypothesis: none (default), escalation (with the "
                           "extra chains when an answer escalates), pooled (on every request); README 'Denoiser vs "
                           "one-shot matching'")
+    second_look: str = Field("none", pattern="^(none|swap)$", description="rigid mode: a second pass for answers "
+                             "that are not 'ok' (swap: target to source at 768 superpoints, the more confident "
+                             "answer kept); none (default). Its calibration must be refit with it: README 'Status'")
     log_level: str = "info"
     api_key: str | None = None
     cors_origins: list[str] = []

@@ -5,6 +5,7 @@
 """
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -21,7 +22,7 @@ from service.pipeline.ddim import DdimSchedule
 from service.pipeline.hypotheses import Hypothesis, ambiguity, rank, rank_by_confidence, support
 from service.pipeline.manifest import ModelManifest
 from service.pipeline.pose import (ICP_METHODS, extract_correspondences, fitness_rmse, icp_method,
-                                   make_transform, ransac_rigid, refine_icp)
+                                   make_transform, ransac_rigid, refine_icp, rigid_inverse)
 from service.pipeline.parse import estimate_spacing
 from service.pipeline.preprocess import CloudInputs, prepare_cloud
 from service.pipeline.sampler import SampleResult, sample
@@ -40,6 +41,8 @@ ESCALATE_HYPOTHESES = 8       # K after escalation: when the best of the first K
 ONE_SHOT_CHAIN = 1000         # chain index of the one-shot hypothesis (no DDIM chain has it)
 ONE_SHOT_TEMPERATURE = 0.02   # dual-softmax temperature of the one-shot plan (cosine similarities)
 ONE_SHOT_MODES = (None, "none", "escalation", "pooled", "only")   # RegistrationPipeline.one_shot
+SECOND_LOOK_MODES = (None, "none", "swap")    # RegistrationPipeline.second_look
+SECOND_LOOK_SUPERPOINTS = 768  # the second look's superpoint cap (bench/rigid_superpoints_probe.py)
 
 
 def one_shot_plan(src_feats: NDArray[np.floating], ref_feats: NDArray[np.floating], temperature: float
@@ -118,6 +121,27 @@ class RegistrationResult:
     prior: dict[str, Any]                       # the constraints used (Prior.describe)
     timings_ms: dict[str, float] = field(default_factory=dict)
     trust_reasons: list[dict[str, Any]] = field(default_factory=list)   # why it is not ok (Calibration.reasons)
+    second_look: str | None = None              # None: none ran; "kept": it ran, this pass's answer kept; "taken"
+
+
+def _inverted(again: RegistrationResult, first: RegistrationResult,
+              fit_first: Callable[[NDArray[np.float64]], tuple[float, float]], spent_ms: float) -> RegistrationResult:
+    """The second look's answer (target registered to source) as an answer source -> target: poses inverted,
+    correspondence columns swapped, fitness / RMSE / estimated overlap recomputed on the first pass's grid (the
+    share of the source, as always); trust features, confidence, status, hypotheses' scores and ambiguity are
+    the second look's own. Timings: the first pass's, plus ``second_look`` (the whole second pass)."""
+    t = rigid_inverse(again.transformation)
+    fitness, rmse = fit_first(t)
+    corr = again.correspondences[:, [1, 0, 2]] if len(again.correspondences) else again.correspondences
+    timings = {**first.timings_ms, "second_look": spent_ms,
+               "total": round(first.timings_ms["total"] + spent_ms, 2)}
+    return dataclasses.replace(
+        again, transformation=t, fitness=fitness, inlier_rmse=rmse, correspondences=corr,
+        estimated_overlap=fitness, voxel_size=first.voxel_size, voxel_size_source=first.voxel_size_source,
+        num_superpoints={"source": again.num_superpoints["target"], "target": again.num_superpoints["source"]},
+        step_transformations=[rigid_inverse(w) for w in again.step_transformations],
+        hypotheses=[dataclasses.replace(h, transformation=rigid_inverse(h.transformation)) for h in again.hypotheses],
+        prior=first.prior, timings_ms=timings, second_look="taken")
 
 
 T = TypeVar("T")
@@ -199,6 +223,7 @@ class RegistrationPipeline:
         self.chain_workers = max(1, min(self.threads, DEFAULT_HYPOTHESES))
         self.confidence_ranking = True     # False: by fitness alone, the earlier ranking (bench/escalation.py)
         self.one_shot = None
+        self.second_look = None
         method = icp_method(self.config.get("pose", {}))
         if method not in ICP_METHODS:
             raise ModelContractError(f"manifest pose.icp_method {method!r}: this service knows {list(ICP_METHODS)}")
@@ -218,17 +243,32 @@ class RegistrationPipeline:
             raise ValueError(f"one_shot {mode!r}: one of {ONE_SHOT_MODES}")
         self._one_shot = None if mode == "none" else mode
 
+    @property
+    def second_look(self) -> str | None:
+        """A second pass for answers that are not "ok" (DIFFREG_SECOND_LOOK): None = never ("none" sets it too);
+        "swap" = the target registered to the source at SECOND_LOOK_SUPERPOINTS superpoints (other superpoints,
+        and other features: the backbone's cross-attention is not symmetric), its answer inverted and taken when
+        its calibrated confidence is higher (``register``)."""
+        return self._second_look
+
+    @second_look.setter
+    def second_look(self, mode: str | None) -> None:
+        if mode not in SECOND_LOOK_MODES:
+            raise ValueError(f"second_look {mode!r}: one of {SECOND_LOOK_MODES}")
+        self._second_look = None if mode == "none" else mode
+
     def calibration_mismatch(self) -> str | None:
         """Why the calibration does not describe the answers this pipeline gives, or None: it was collected with
-        another one-shot mode (its meta's ``one_shot``; calibrations older than that key: none)."""
+        another one-shot mode or second look (its meta's ``one_shot`` / ``second_look``; calibrations older than
+        those keys: none)."""
         if self.calibration is None:
             return None
-        fit = self.calibration.meta.get("one_shot") or "none"
-        mode = self.one_shot or "none"
-        if fit == mode:
-            return None
-        return (f"calibration.json was collected with one_shot={fit}, the pipeline runs one_shot={mode}: confidence "
-                f"and status are not calibrated for its answers (refit: export/calibrate.py --one-shot {mode})")
+        for key, flag, mode in (("one_shot", "one-shot", self.one_shot), ("second_look", "second-look", self.second_look)):
+            fit, mode = self.calibration.meta.get(key) or "none", mode or "none"
+            if fit != mode:
+                return (f"calibration.json was collected with {key}={fit}, the pipeline runs {key}={mode}: confidence "
+                        f"and status are not calibrated for its answers (refit: export/calibrate.py --{flag} {mode})")
+        return None
 
     @classmethod
     def load(cls, model_dir: Path | str, threads: int = 2) -> "RegistrationPipeline":
@@ -240,16 +280,20 @@ class RegistrationPipeline:
             raise ModelContractError(f"{cal_path}: unusable calibration: {e}") from e
         return cls(ModelManifest.load(Path(model_dir)), threads, cal)
 
-    def _prepare(self, points: NDArray[np.float64], voxel_size: float | None, field_name: str) -> CloudInputs:
+    def _prepare(self, points: NDArray[np.float64], voxel_size: float | None, field_name: str,
+                 max_superpoints: int | None = None) -> CloudInputs:
         pre = dict(self.config["preprocess"])
         if voxel_size is not None:
             pre["voxel_size"] = voxel_size
+        if max_superpoints is not None:
+            pre["max_superpoints"] = max_superpoints
         return prepare_checked(points, pre, field_name)
 
     def register(self, source: NDArray[np.floating], target: NDArray[np.floating], *, num_steps: int | None = None,
                  seed: int = 0, voxel_size: float | None = None, refine: bool = True, num_hypotheses: int = DEFAULT_HYPOTHESES,
                  progress: Progress | None = None, prior: Prior | None = None,
-                 escalate_to: int | None = ESCALATE_HYPOTHESES, polish: Polish | None = None) -> RegistrationResult:
+                 escalate_to: int | None = ESCALATE_HYPOTHESES, polish: Polish | None = None,
+                 second_look: bool = True) -> RegistrationResult:
         """(n, 3), (m, 3) metres, any frames -> RegistrationResult (transform maps source into target).
         ``prior`` (see Prior): a dof constraint and/or an initial guess with a trust region.
 
@@ -264,7 +308,38 @@ class RegistrationPipeline:
         using ``refine`` (this request's ICP, original frames in and out). Status and confidence are those of
         the pose it returns.
         ``progress(stage, done, total)`` is called at every stage start, every DDIM step and every RANSAC
-        batch; an exception it raises (a cancelled request, a passed deadline) aborts the work there."""
+        batch; an exception it raises (a cancelled request, a passed deadline) aborts the work there.
+        With ``second_look`` (the pipeline's setting) an answer that is not "ok" gets a second pass, target to
+        source (see ``second_look``), unless the request has a prior, a polish hook or ``second_look=False``;
+        ``second_look`` in the result says whether it ran and which answer this is."""
+        kw: dict[str, Any] = dict(num_steps=num_steps, seed=seed, voxel_size=voxel_size, refine=refine,
+                                  num_hypotheses=num_hypotheses, progress=progress, escalate_to=escalate_to)
+        first, fit_first = self._register_once(source, target, prior=prior, polish=polish, **kw)
+        plain = prior is None or (prior.dof == "6" and prior.init is None)
+        if (self.second_look is None or not second_look or not plain or polish is not None
+                or first.status in (None, "ok")):
+            return first
+        t0 = time.perf_counter()
+        try:
+            again: RegistrationResult | None = self._register_once(
+                target, source, prior=None, max_superpoints=SECOND_LOOK_SUPERPOINTS, **kw)[0]
+        except BadInput:               # the target alone fails a check the source passed: keep the first answer
+            again = None
+        spent = round((time.perf_counter() - t0) * 1000.0, 2)
+        if again is None or (again.confidence or 0.0) <= (first.confidence or 0.0):
+            first.second_look = "kept"
+            first.timings_ms["second_look"] = spent
+            first.timings_ms["total"] = round(first.timings_ms["total"] + spent, 2)
+            return first
+        return _inverted(again, first, fit_first, spent)
+
+    def _register_once(self, source: NDArray[np.floating], target: NDArray[np.floating], *, num_steps: int | None,
+                       seed: int, voxel_size: float | None, refine: bool, num_hypotheses: int,
+                       progress: Progress | None, prior: Prior | None, escalate_to: int | None,
+                       polish: Polish | None = None, max_superpoints: int | None = None
+                       ) -> tuple[RegistrationResult, Callable[[NDArray[np.float64]], tuple[float, float]]]:
+        """One pass of ``register`` (``max_superpoints`` overrides the manifest's cap) -> its result and the
+        fitness of any pose (original frames) on this pass's fine grid, (fitness, inlier RMSE)."""
         t_start = time.perf_counter()
         timer = _Timer()
         tick: Progress = progress or (lambda stage, done, total: None)
@@ -273,8 +348,9 @@ class RegistrationPipeline:
         src64, ref64 = np.asarray(source, np.float64), np.asarray(target, np.float64)
         c_src, c_ref = src64.mean(0), ref64.mean(0)                        # re-centre before float32 work
         with timer("preprocess"):
-            src, ref = _map(lambda a: self._prepare(*a), [(src64 - c_src, voxel_size, "source"),
-                                                          (ref64 - c_ref, voxel_size, "target")], self.threads)
+            src, ref = _map(lambda a: self._prepare(*a, max_superpoints), [(src64 - c_src, voxel_size, "source"),
+                                                                           (ref64 - c_ref, voxel_size, "target")],
+                            self.threads)
             src_f, ref_f = src.points_f.astype(np.float64), ref.points_f.astype(np.float64)
             ref_tree, src_tree = cKDTree(ref_f), cKDTree(src_f)
             score_pts = src_f[::max(1, len(src_f) // SCORE_POINTS)]         # fitness of K hypotheses on <= ~20 k
@@ -383,6 +459,9 @@ class RegistrationPipeline:
             ref_idx = _input_index(ref, corr[:, 1], ref_tree)
             reasons = self.calibration.reasons(trust_f) if self.calibration and status not in (None, "ok") else []
         timer.ms["total"] = round((time.perf_counter() - t_start) * 1000.0, 2)
+
+        def fit_original(t: NDArray[np.float64]) -> tuple[float, float]:
+            return fitness_rmse(src_f, ref_tree, centre(t), 2.0 * vs, self.threads)
         return RegistrationResult(
             transformation=uncentre(transform_c),
             fitness=fitness, inlier_rmse=rmse,
@@ -400,7 +479,7 @@ class RegistrationPipeline:
             estimated_overlap=fitness,
             timings_ms=timer.ms,
             trust_reasons=reasons,
-        )
+        ), fit_original
 
     def _confidence(self, h: Hypothesis, agreeing: int, k_hyp: int, src: CloudInputs, src_f: NDArray[np.float64],
                     ref_f: NDArray[np.float64], src_tree: cKDTree, ref_tree: cKDTree, vs: float,

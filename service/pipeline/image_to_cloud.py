@@ -441,7 +441,8 @@ class ImageToCloudPipeline:
             try:
                 return self.rigid.register(pts * c, cloud, num_steps=num_steps, seed=seed, voxel_size=voxel_size,
                                            refine=refine, num_hypotheses=num_hypotheses, progress=tick,
-                                           escalate_to=escalate_to if len(coarse) == 1 else None, polish=polish)
+                                           escalate_to=escalate_to if len(coarse) == 1 else None, polish=polish,
+                                           second_look=False)   # not measured on depth frames (README)
             except BadInput as e:                                          # name the upload it came from
                 if e.field == "source":
                     what, fld = ("depth (back-projected):", "depth") if mono is None else \
