@@ -44,18 +44,21 @@ def stand_in(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> dict[str, Any]:
     seen: dict[str, Any] = {}
 
     class Pipeline:
-        one_shot = RegistrationPipeline.one_shot          # the real switch ("none" -> None)
+        one_shot = RegistrationPipeline.one_shot          # the real switches ("none" -> None)
+        second_look = RegistrationPipeline.second_look
 
         def __init__(self, manifest: Any, threads: int, calibration: Calibration | None) -> None:
             seen["calibration"] = calibration
             self.manifest = manifest
             self.config = {"pose": {}}
             self.one_shot = None
+            self.second_look = None
 
         def register(self, src: np.ndarray, ref: np.ndarray, seed: int = 0) -> _Result:
             rng = np.random.default_rng(len(seen.setdefault("calls", [])))
             seen["calls"].append(1)
             seen["one_shot"] = getattr(self, "one_shot", "unset")
+            seen["second_look"] = getattr(self, "second_look", "unset")
             return _Result({k: float(rng.normal()) for k in FEATURES})
 
     class Manifest:
@@ -143,3 +146,19 @@ def test_one_shot_collects_with_that_pipeline_and_records_it(
     _run(monkeypatch, "--model-dir", str(d), "--pairs", "40", "--folds", "2", "--threads", "1", "--one-shot", "escalation")
     assert stand_in["one_shot"] == "escalation"
     assert json.loads((d / "calibration.json").read_text())["meta"]["one_shot"] == "escalation"
+
+
+def test_second_look_needs_a_calibration_to_collect_with_and_is_recorded(
+        stand_in: dict[str, Any], monkeypatch: pytest.MonkeyPatch) -> None:
+    d = stand_in["dir"]
+    base = ["--model-dir", str(d), "--pairs", "40", "--folds", "2", "--threads", "1"]
+    _run(monkeypatch, *base)
+    assert stand_in["second_look"] is None
+    assert json.loads((d / "calibration.json").read_text())["meta"]["second_look"] == "none"
+    with pytest.raises(SystemExit, match="--collect-with"):      # it decides by confidence: none without one
+        _run(monkeypatch, *base, "--second-look", "swap")
+    first = d / "first.json"
+    (d / "calibration.json").rename(first)
+    _run(monkeypatch, *base, "--second-look", "swap", "--collect-with", str(first))
+    assert stand_in["second_look"] == "swap"
+    assert json.loads((d / "calibration.json").read_text())["meta"]["second_look"] == "swap"
