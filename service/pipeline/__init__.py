@@ -266,8 +266,10 @@ class RegistrationPipeline:
         for key, flag, mode in (("one_shot", "one-shot", self.one_shot), ("second_look", "second-look", self.second_look)):
             fit, mode = self.calibration.meta.get(key) or "none", mode or "none"
             if fit != mode:
+                steer = " --collect-with <this calibration.json>" if key == "second_look" and mode != "none" else ""
                 return (f"calibration.json was collected with {key}={fit}, the pipeline runs {key}={mode}: confidence "
-                        f"and status are not calibrated for its answers (refit: export/calibrate.py --{flag} {mode})")
+                        f"and status are not calibrated for its answers (refit: export/calibrate.py --{flag} {mode}"
+                        f"{steer})")
         return None
 
     @classmethod

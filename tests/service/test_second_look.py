@@ -146,3 +146,24 @@ def test_http_answer_says_which_look_answered(monkeypatch):
         finally:
             clients.close()
             monkeypatch.undo()
+
+
+def test_bad_setting_refused_and_a_second_pass_bad_input_keeps_the_first_answer(pipe, monkeypatch):
+    from pydantic import ValidationError
+
+    from service.errors import BadInput
+    from service.settings import Settings
+    with pytest.raises(ValidationError):
+        Settings(second_look="always")
+    src, ref = _case()
+    pipe.calibration = _ByDirection(_n_fine(pipe, src), first=0.1, second=0.9)
+    pipe.second_look = "swap"
+    once = pipe._register_once
+
+    def refuse_swapped(source, target, **kw):
+        if kw.get("max_superpoints"):
+            raise BadInput("target: degenerate", field="source")
+        return once(source, target, **kw)
+    monkeypatch.setattr(pipe, "_register_once", refuse_swapped)
+    r = pipe.register(src, ref, num_hypotheses=1, escalate_to=None)
+    assert r.second_look == "kept" and r.confidence == 0.1
