@@ -32,11 +32,14 @@ def main() -> None:
     ap.add_argument("--model-dir", type=Path, default=DEFAULT_MODEL_DIR)
     ap.add_argument("--runs", type=int, default=7)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--second-look", choices=("none", "swap"), default="none",
+                    help="the second look for answers not ok (DIFFREG_SECOND_LOOK); default none, as served")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "real_timing.json")
     args = ap.parse_args()
     if not (REAL / "pairs.json").exists():
         sys.exit(f"{REAL} not found: this benchmark needs the real pairs")
     pipe = RegistrationPipeline.load(args.model_dir, threads=args.threads)
+    pipe.second_look = args.second_look
     methods = {"diffreg": run_diffreg(pipe, None, DEFAULT_HYPOTHESES), "open3d_fpfh_ransac": run_open3d(icp=False)}
     pairs = real_pairs(np.random.default_rng(2026), motions=0)
     for fn in methods.values():
@@ -56,7 +59,7 @@ def main() -> None:
                                                   for r in rows))
     summary["pairs"] = len(rows)
     print(summary)
-    meta = run_meta(pipe.manifest, runs_per_pair=args.runs, ort_threads=args.threads)
+    meta = run_meta(pipe.manifest, runs_per_pair=args.runs, ort_threads=args.threads, second_look=args.second_look)
     write_results({"summary": summary, "per_pair": rows, "meta": meta}, args.out)
 
 
