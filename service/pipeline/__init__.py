@@ -125,23 +125,21 @@ class RegistrationResult:
 
 
 def _inverted(again: RegistrationResult, first: RegistrationResult,
-              fit_first: Callable[[NDArray[np.float64]], tuple[float, float]], spent_ms: float) -> RegistrationResult:
+              fit_first: Callable[[NDArray[np.float64]], tuple[float, float]]) -> RegistrationResult:
     """The second look's answer (target registered to source) as an answer source -> target: poses inverted,
     correspondence columns swapped, fitness / RMSE / estimated overlap recomputed on the first pass's grid (the
     share of the source, as always); trust features, confidence, status, hypotheses' scores and ambiguity are
-    the second look's own. Timings: the first pass's, plus ``second_look`` (the whole second pass)."""
+    the second look's own. Timings: ``first``'s (its stages and ``second_look``, the whole second pass)."""
     t = rigid_inverse(again.transformation)
     fitness, rmse = fit_first(t)
     corr = again.correspondences[:, [1, 0, 2]] if len(again.correspondences) else again.correspondences
-    timings = {**first.timings_ms, "second_look": spent_ms,
-               "total": round(first.timings_ms["total"] + spent_ms, 2)}
     return dataclasses.replace(
         again, transformation=t, fitness=fitness, inlier_rmse=rmse, correspondences=corr,
         estimated_overlap=fitness, voxel_size=first.voxel_size, voxel_size_source=first.voxel_size_source,
         num_superpoints={"source": again.num_superpoints["target"], "target": again.num_superpoints["source"]},
         step_transformations=[rigid_inverse(w) for w in again.step_transformations],
         hypotheses=[dataclasses.replace(h, transformation=rigid_inverse(h.transformation)) for h in again.hypotheses],
-        prior=first.prior, timings_ms=timings, second_look="taken")
+        prior=first.prior, timings_ms=first.timings_ms, second_look="taken")
 
 
 T = TypeVar("T")
@@ -328,12 +326,12 @@ class RegistrationPipeline:
         except BadInput:               # the target alone fails a check the source passed: keep the first answer
             again = None
         spent = round((time.perf_counter() - t0) * 1000.0, 2)
+        first.timings_ms = {**first.timings_ms, "second_look": spent,          # either answer: the first pass's
+                            "total": round(first.timings_ms["total"] + spent, 2)}  # stages plus the second pass
         if again is None or (again.confidence or 0.0) <= (first.confidence or 0.0):
             first.second_look = "kept"
-            first.timings_ms["second_look"] = spent
-            first.timings_ms["total"] = round(first.timings_ms["total"] + spent, 2)
             return first
-        return _inverted(again, first, fit_first, spent)
+        return _inverted(again, first, fit_first)
 
     def _register_once(self, source: NDArray[np.floating], target: NDArray[np.floating], *, num_steps: int | None,
                        seed: int, voxel_size: float | None, refine: bool, num_hypotheses: int,
