@@ -38,6 +38,7 @@ def _load(model_dir: str | None, threads: int | None, mode: str = "rigid") -> An
         return NonRigidPipeline.load(Path(model_dir) if model_dir else s.nonrigid_model_dir, threads or s.ort_threads)
     rigid = RegistrationPipeline.load(Path(model_dir) if model_dir else s.model_dir, threads or s.ort_threads)
     rigid.one_shot = s.one_shot                                            # DIFFREG_ONE_SHOT, as the server
+    rigid.second_look = s.second_look                                      # DIFFREG_SECOND_LOOK, as the server
     if mode == "image_to_cloud":
         return ImageToCloudPipeline.load(rigid, s.i2c_model_dir, threads or s.ort_threads, s.depth_model_dir)
     return rigid

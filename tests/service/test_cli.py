@@ -71,6 +71,19 @@ def test_cli_budget_is_the_servers(tmp_path, golden_dir, monkeypatch):
     assert seen == [(2, None), (Settings().default_hypotheses, 6)]
 
 
+def test_cli_pipeline_switches_are_the_servers(golden_dir, monkeypatch):
+    """DIFFREG_ONE_SHOT and DIFFREG_SECOND_LOOK reach the CLI's pipeline as they reach the server's (lifespan)."""
+    from service.cli import _load
+    monkeypatch.setenv("DIFFREG_ONE_SHOT", "escalation")
+    monkeypatch.setenv("DIFFREG_SECOND_LOOK", "swap")
+    p = _load(str(golden_dir), 1)
+    assert (p.one_shot, p.second_look) == ("escalation", "swap")
+    monkeypatch.delenv("DIFFREG_ONE_SHOT")
+    monkeypatch.delenv("DIFFREG_SECOND_LOOK")
+    p = _load(str(golden_dir), 1)
+    assert (p.one_shot, p.second_look) == (None, None)
+
+
 def test_cli_cloud_modes_bad_input_exit_2(tmp_path, golden_dir, capsys):
     s, t = write_pair(tmp_path, golden_dir)
     line = tmp_path / "line.xyz"
