@@ -21,7 +21,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.common import run_meta, write_results  # noqa: E402
+from bench.common import add_pipeline_switches, run_meta, write_results  # noqa: E402
 from bench.rigid import REAL, real_pairs, run_diffreg, run_open3d  # noqa: E402
 from service.pipeline import DEFAULT_HYPOTHESES, RegistrationPipeline  # noqa: E402
 from service.settings import DEFAULT_MODEL_DIR  # noqa: E402
@@ -32,8 +32,7 @@ def main() -> None:
     ap.add_argument("--model-dir", type=Path, default=DEFAULT_MODEL_DIR)
     ap.add_argument("--runs", type=int, default=7)
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--second-look", choices=("none", "swap"), default="none",
-                    help="the second look for answers not ok (DIFFREG_SECOND_LOOK); default none, as served")
+    add_pipeline_switches(ap, one_shot=False)
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "real_timing.json")
     args = ap.parse_args()
     if not (REAL / "pairs.json").exists():

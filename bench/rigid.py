@@ -29,7 +29,7 @@ from scipy.spatial import cKDTree
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.common import load_average, machine, pyplot, recall_bars, write_results  # noqa: E402
+from bench.common import add_pipeline_switches, load_average, machine, pyplot, recall_bars, write_results  # noqa: E402
 
 from models.data.trust_pairs import random_motion  # noqa: E402
 from service.pipeline import DEFAULT_HYPOTHESES, RegistrationPipeline  # noqa: E402
@@ -176,10 +176,7 @@ def main() -> None:
     ap.add_argument("--real-motions", type=int, default=10, help="random motions per real pair (moved split)")
     ap.add_argument("--threads", type=int, default=2, help="onnxruntime intra-op threads")
     ap.add_argument("--no-open3d", action="store_true")
-    ap.add_argument("--one-shot", choices=("none", "escalation", "pooled"), default="none",
-                    help="the one-shot hypothesis (DIFFREG_ONE_SHOT); default none, as served")
-    ap.add_argument("--second-look", choices=("none", "swap"), default="none",
-                    help="the second look for answers not ok (DIFFREG_SECOND_LOOK); default none, as served")
+    add_pipeline_switches(ap)
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "rigid.json")
     args = ap.parse_args()
 

@@ -26,6 +26,8 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 from rigid import run_open3d  # noqa: E402
 
+from bench.common import add_pipeline_switches  # noqa: E402
+
 from models.data.synthetic import TEST_SEEDS  # noqa: E402
 from models.data.trust_pairs import is_correct, trust_pairs  # noqa: E402
 from service.pipeline import RegistrationPipeline  # noqa: E402
@@ -41,10 +43,7 @@ def main() -> None:
     ap.add_argument("--seed-offset", type=int, default=600, help="first TEST_SEEDS scene, relative")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--no-open3d", action="store_true")
-    ap.add_argument("--one-shot", choices=("none", "escalation", "pooled"), default="none",
-                    help="the one-shot hypothesis (DIFFREG_ONE_SHOT); default none, as served")
-    ap.add_argument("--second-look", choices=("none", "swap"), default="none",
-                    help="the second look for answers not ok (DIFFREG_SECOND_LOOK); default none, as served")
+    add_pipeline_switches(ap)
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "trust.json")
     args = ap.parse_args()
     pipe = RegistrationPipeline.load(args.model_dir, threads=args.threads)

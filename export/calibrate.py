@@ -22,6 +22,14 @@ targets: <= 5 % and >= 90 %). The default 0.035 balances the two margins on the 
 pipeline with escalation (3.5 % vs 92 %; 3 %, the earlier default, gave 2.9 % vs 89 % there); the script
 prints that trade-off for a few budgets. ``--rows-out`` saves the collected answers and ``--from-rows`` refits
 from them without running the pipeline again (same fit, other settings).
+
+``--second-look swap`` collects the answers of a pipeline with the second look, with ``--collect-with``'s
+calibration deciding (ranking, escalation, whether to look again, which answer to keep), and writes
+<model-dir>/calibration-second-look.json: the service reports those answers' confidence and status from it and
+leaves calibration.json (which must be the one collected with) to decide. The two files go together.
+
+    python export/calibrate.py --model-dir artifacts/diffreg-pc2pc-0.2.0 --threads 1 --second-look swap \
+        --collect-with artifacts/diffreg-pc2pc-0.2.0/calibration.json
 """
 from __future__ import annotations
 
@@ -38,9 +46,10 @@ sys.path.insert(0, str(ROOT))
 
 from models.data.synthetic import TRAIN_SEEDS  # noqa: E402
 from models.data.trust_pairs import is_correct, trust_pairs  # noqa: E402
-from service.pipeline import RegistrationPipeline  # noqa: E402
+from service.pipeline import SECOND_LOOK_CALIBRATION, RegistrationPipeline  # noqa: E402
 from service.pipeline.manifest import ModelManifest  # noqa: E402
 from service.pipeline.pose import icp_method  # noqa: E402
+from service.settings import ONE_SHOT_SETTINGS, SECOND_LOOK_SETTINGS, Settings  # noqa: E402
 from service.pipeline.trust import (Calibration, auroc, choose_thresholds, feature_matrix,  # noqa: E402
                                     out_of_fold_confidence, reliability)
 
@@ -52,12 +61,14 @@ def main() -> None:
     ap.add_argument("--non-overlap", type=float, default=0.2)
     ap.add_argument("--first-seed", type=int, default=50_000, help="first training-range scene seed used")
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--one-shot", choices=("none", "escalation", "pooled"), default="none",
+    served = {k: Settings.model_fields[k].default for k in ("one_shot", "second_look")}
+    ap.add_argument("--one-shot", choices=ONE_SHOT_SETTINGS, default=served["one_shot"],
                     help="collect the answers of a pipeline with the one-shot hypothesis (serve it with the same "
-                         "DIFFREG_ONE_SHOT); default none, as served")
-    ap.add_argument("--second-look", choices=("none", "swap"), default="none",
+                         f"DIFFREG_ONE_SHOT); default {served['one_shot']}, as served")
+    ap.add_argument("--second-look", choices=SECOND_LOOK_SETTINGS, default=served["second_look"],
                     help="collect the answers of a pipeline with the second look (DIFFREG_SECOND_LOOK); it decides "
-                         "by a calibration's confidence, so it needs --collect-with; default none, as served")
+                         f"by a calibration's confidence, so it needs --collect-with; default {served['second_look']}, "
+                         "as served")
     ap.add_argument("--l2", type=float, default=1e-2, help="L2 penalty of the logistic regression")
     ap.add_argument("--folds", type=int, default=5, help="folds (by scene) for Platt scaling and the thresholds")
     ap.add_argument("--collect-with", type=Path, default=None,
@@ -138,7 +149,7 @@ def collect(args: argparse.Namespace) -> tuple[list[dict], dict]:
 
 
 def fit(args: argparse.Namespace, items: list[dict], meta: dict) -> None:
-    """Fit, report the failed-threshold trade-off, write <model-dir>/calibration.json."""
+    """Fit, report the failed-threshold trade-off, write <model-dir>/calibration.json (output_name)."""
     rows, labels = [it["features"] for it in items], [bool(it["correct"]) for it in items]
     groups = [scene_group(it["name"]) for it in items]
     cal = Calibration.fit(rows, labels, {**meta, "max_failed_correct": args.max_failed_correct}, groups=groups,
@@ -156,9 +167,16 @@ def fit(args: argparse.Namespace, items: list[dict], meta: dict) -> None:
         trade[str(budget)] = {"failed_threshold": t, "correct_failed": round(float(np.mean(oof[y] < t)), 4),
                               "non_overlapping_failed": round(float(np.mean(oof[none] < t)), 4) if none.any() else None}
     cal.meta["failed_threshold_tradeoff_out_of_fold"] = trade
-    cal.save(args.model_dir / "calibration.json")
+    out = args.model_dir / output_name(meta)
+    cal.save(out)
     print(json.dumps({"thresholds": cal.thresholds, **cal.meta}, indent=1))
-    print(f"wrote {args.model_dir / 'calibration.json'}")
+    print(f"wrote {out}")
+
+
+def output_name(meta: dict) -> str:
+    """calibration.json, or SECOND_LOOK_CALIBRATION for answers collected with a second look: those only report
+    the second-look pipeline's answers, while the calibration.json they were collected with still decides."""
+    return "calibration.json" if (meta.get("second_look") or "none") == "none" else SECOND_LOOK_CALIBRATION
 
 
 if __name__ == "__main__":

@@ -12,6 +12,13 @@ DEFAULT_MODEL_DIR = Path(__file__).resolve().parents[1] / "artifacts" / "diffreg
 DEFAULT_NONRIGID_MODEL_DIR = Path(__file__).resolve().parents[1] / "artifacts" / "diffreg-nonrigid-0.1.1"
 DEFAULT_I2C_MODEL_DIR = Path(__file__).resolve().parents[1] / "artifacts" / "diffreg-i2c-0.1.0"
 DEFAULT_DEPTH_MODEL_DIR = Path(__file__).resolve().parents[1] / "artifacts" / "diffreg-depth-0.1.0"
+# the values of DIFFREG_ONE_SHOT / DIFFREG_SECOND_LOOK, also the choices of the scripts' --one-shot / --second-look
+ONE_SHOT_SETTINGS = ("none", "escalation", "pooled")
+SECOND_LOOK_SETTINGS = ("none", "swap")
+
+
+def _one_of(values: tuple[str, ...]) -> str:
+    return "^(" + "|".join(values) + ")$"
 
 
 class Settings(BaseSettings):
@@ -46,11 +53,11 @@ class Settings(BaseSettings):
                                      "answer of the first default_hypotheses is not 'ok' (requests without "
                                      "num_hypotheses only; 0 = never)")
     max_hypotheses: int = Field(8, ge=1, le=16)
-    one_shot: str = Field("none", pattern="^(none|escalation|pooled)$", description="rigid mode: the backbone's "
+    one_shot: str = Field("none", pattern=_one_of(ONE_SHOT_SETTINGS), description="rigid mode: the backbone's "
                           "one-shot plan (no denoiser) as one more hypothesis: none (default), escalation (with the "
                           "extra chains when an answer escalates), pooled (on every request); README 'Denoiser vs "
                           "one-shot matching'")
-    second_look: str = Field("none", pattern="^(none|swap)$", description="rigid mode: a second pass for answers "
+    second_look: str = Field("none", pattern=_one_of(SECOND_LOOK_SETTINGS), description="rigid mode: a second pass for answers "
                              "that are not 'ok' (swap: target to source at 768 superpoints, the more confident "
                              "answer kept); none (default). Its calibration must be refit with it: README 'Status'")
     log_level: str = "info"

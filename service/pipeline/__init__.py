@@ -42,6 +42,9 @@ ONE_SHOT_CHAIN = 1000         # chain index of the one-shot hypothesis (no DDIM 
 ONE_SHOT_TEMPERATURE = 0.02   # dual-softmax temperature of the one-shot plan (cosine similarities)
 ONE_SHOT_MODES = (None, "none", "escalation", "pooled", "only")   # RegistrationPipeline.one_shot
 SECOND_LOOK_MODES = (None, "none", "swap")    # RegistrationPipeline.second_look
+# beside calibration.json: the calibration of the answers a second-look pipeline gives (export/calibrate.py
+# --second-look); calibration.json still ranks, escalates and decides, this one only reports (``register``)
+SECOND_LOOK_CALIBRATION = "calibration-second-look.json"
 SECOND_LOOK_SUPERPOINTS = 768  # the second look's superpoint cap (bench/rigid_superpoints_probe.py)
 
 
@@ -222,6 +225,7 @@ class RegistrationPipeline:
         self.confidence_ranking = True     # False: by fitness alone, the earlier ranking (bench/escalation.py)
         self.one_shot = None
         self.second_look = None
+        self.second_look_calibration: Calibration | None = None   # SECOND_LOOK_CALIBRATION, when present
         method = icp_method(self.config.get("pose", {}))
         if method not in ICP_METHODS:
             raise ModelContractError(f"manifest pose.icp_method {method!r}: this service knows {list(ICP_METHODS)}")
@@ -256,29 +260,46 @@ class RegistrationPipeline:
         self._second_look = None if mode == "none" else mode
 
     def calibration_mismatch(self) -> str | None:
-        """Why the calibration does not describe the answers this pipeline gives, or None: it was collected with
-        another one-shot mode or second look (its meta's ``one_shot`` / ``second_look``; calibrations older than
-        those keys: none)."""
+        """Why the calibrations do not describe the answers this pipeline gives, or None. calibration.json must
+        have been collected with this one-shot mode and without a second look (its meta's ``one_shot`` /
+        ``second_look``; calibrations older than those keys: none); with a second look on,
+        SECOND_LOOK_CALIBRATION must be there, collected with this second look while calibration.json decided."""
         if self.calibration is None:
             return None
-        for key, flag, mode in (("one_shot", "one-shot", self.one_shot), ("second_look", "second-look", self.second_look)):
+        for key, flag, mode in (("one_shot", "one-shot", self.one_shot), ("second_look", "second-look", None)):
             fit, mode = self.calibration.meta.get(key) or "none", mode or "none"
             if fit != mode:
-                steer = " --collect-with <this calibration.json>" if key == "second_look" and mode != "none" else ""
                 return (f"calibration.json was collected with {key}={fit}, the pipeline runs {key}={mode}: confidence "
-                        f"and status are not calibrated for its answers (refit: export/calibrate.py --{flag} {mode}"
-                        f"{steer})")
+                        f"and status are not calibrated for its answers (refit: export/calibrate.py --{flag} {mode})")
+        if self.second_look is None:
+            return None
+        refit = (f"(fit it: export/calibrate.py --second-look {self.second_look} --collect-with "
+                 "<this calibration.json>)")
+        sl = self.second_look_calibration
+        if sl is None:
+            return (f"second_look={self.second_look} without {SECOND_LOOK_CALIBRATION}: confidence and status of its "
+                    f"answers come from the single-pass calibration.json, which is not calibrated for them {refit}")
+        if (sl.meta.get("second_look") or "none") != self.second_look:
+            return (f"{SECOND_LOOK_CALIBRATION} was collected with second_look={sl.meta.get('second_look') or 'none'}, "
+                    f"the pipeline runs second_look={self.second_look} {refit}")
+        if (sl.meta.get("collected_with") or {}).get("thresholds") != self.calibration.thresholds:
+            return (f"{SECOND_LOOK_CALIBRATION} was collected while another calibration.json decided (its "
+                    f"collected_with thresholds differ from calibration.json's) {refit}")
         return None
 
     @classmethod
     def load(cls, model_dir: Path | str, threads: int = 2) -> "RegistrationPipeline":
         """Raises ModelContractError when anything on disk disagrees with the manifest."""
-        cal_path = Path(model_dir) / "calibration.json"
-        try:
-            cal = Calibration.load(cal_path) if cal_path.exists() else None
-        except (ValueError, KeyError, TypeError) as e:
-            raise ModelContractError(f"{cal_path}: unusable calibration: {e}") from e
-        return cls(ModelManifest.load(Path(model_dir)), threads, cal)
+        cals: list[Calibration | None] = []
+        for name in ("calibration.json", SECOND_LOOK_CALIBRATION):
+            cal_path = Path(model_dir) / name
+            try:
+                cals.append(Calibration.load(cal_path) if cal_path.exists() else None)
+            except (ValueError, KeyError, TypeError) as e:
+                raise ModelContractError(f"{cal_path}: unusable calibration: {e}") from e
+        pipe = cls(ModelManifest.load(Path(model_dir)), threads, cals[0])
+        pipe.second_look_calibration = cals[1] if cals[0] is not None else None   # it reports what calibration.json decided
+        return pipe
 
     def _prepare(self, points: NDArray[np.float64], voxel_size: float | None, field_name: str,
                  max_superpoints: int | None = None) -> CloudInputs:
@@ -311,14 +332,17 @@ class RegistrationPipeline:
         batch; an exception it raises (a cancelled request, a passed deadline) aborts the work there.
         With ``second_look`` (the pipeline's setting) an answer that is not "ok" gets a second pass, target to
         source (see ``second_look``), unless the request has a prior, a polish hook or ``second_look=False``;
-        ``second_look`` in the result says whether it ran and which answer this is."""
+        ``second_look`` in the result says whether it ran and which answer this is. calibration.json decides
+        (ranking, escalation, whether to look again, which answer to keep); the answer of such a request, whether
+        the second pass ran or not, reports the confidence and status of SECOND_LOOK_CALIBRATION (``_reported``)."""
         kw: dict[str, Any] = dict(num_steps=num_steps, seed=seed, voxel_size=voxel_size, refine=refine,
                                   num_hypotheses=num_hypotheses, progress=progress, escalate_to=escalate_to)
         first, fit_first = self._register_once(source, target, prior=prior, polish=polish, **kw)
         plain = prior is None or (prior.dof == "6" and prior.init is None)
-        if (self.second_look is None or not second_look or not plain or polish is not None
-                or first.status in (None, "ok")):
+        if self.second_look is None or not second_look or not plain or polish is not None:
             return first
+        if first.status in (None, "ok"):
+            return self._reported(first)
         t0 = time.perf_counter()
         try:
             again: RegistrationResult | None = self._register_once(
@@ -330,8 +354,22 @@ class RegistrationPipeline:
                             "total": round(first.timings_ms["total"] + spent, 2)}  # stages plus the second pass
         if again is None or (again.confidence or 0.0) <= (first.confidence or 0.0):
             first.second_look = "kept"
-            return first
-        return _inverted(again, first, fit_first)
+            return self._reported(first)
+        return self._reported(_inverted(again, first, fit_first))
+
+    def _reported(self, result: RegistrationResult) -> RegistrationResult:
+        """A second-look pipeline's answer (whether the second pass ran or not) with the confidence, status and
+        reasons of SECOND_LOOK_CALIBRATION, fit on exactly such answers; calibration.json, which ranked the
+        chains and decided whether to look again and which answer to keep, stays the judge of the passes.
+        Without that file the answer keeps calibration.json's (calibration_mismatch says so)."""
+        cal = self.second_look_calibration
+        if cal is None or result.status is None:
+            return result
+        conf = cal.confidence(result.trust_features)
+        status = cal.status(conf)
+        result.confidence, result.status = conf, status
+        result.trust_reasons = cal.reasons(result.trust_features) if status != "ok" else []
+        return result
 
     def _register_once(self, source: NDArray[np.floating], target: NDArray[np.floating], *, num_steps: int | None,
                        seed: int, voxel_size: float | None, refine: bool, num_hypotheses: int,

@@ -157,8 +157,11 @@ def test_second_look_needs_a_calibration_to_collect_with_and_is_recorded(
     assert json.loads((d / "calibration.json").read_text())["meta"]["second_look"] == "none"
     with pytest.raises(SystemExit, match="--collect-with"):      # it decides by confidence: none without one
         _run(monkeypatch, *base, "--second-look", "swap")
-    first = d / "first.json"
-    (d / "calibration.json").rename(first)
-    _run(monkeypatch, *base, "--second-look", "swap", "--collect-with", str(first))
+    single = (d / "calibration.json").read_text()
+    _run(monkeypatch, *base, "--second-look", "swap", "--collect-with", str(d / "calibration.json"))
     assert stand_in["second_look"] == "swap"
-    assert json.loads((d / "calibration.json").read_text())["meta"]["second_look"] == "swap"
+    # its own file, beside the calibration that decided (left as it was), and tied to it
+    assert (d / "calibration.json").read_text() == single
+    sl = json.loads((d / "calibration-second-look.json").read_text())
+    assert sl["meta"]["second_look"] == "swap"
+    assert sl["meta"]["collected_with"]["thresholds"] == json.loads(single)["thresholds"]

@@ -108,17 +108,79 @@ def test_not_run_for_ok_answers_priors_polish_or_when_the_caller_says_no(pipe):
     assert pipe.register(src, ref, num_hypotheses=1, escalate_to=None).second_look is None
 
 
-def test_calibration_mismatch_and_setting():
+class _Reports:
+    """A stand-in SECOND_LOOK_CALIBRATION: every answer gets this confidence and status."""
+
+    def __init__(self, confidence: float, status: str) -> None:
+        self.c, self.s = confidence, status
+
+    def confidence(self, features: dict) -> float:
+        return self.c
+
+    def status(self, confidence: float) -> str:
+        return self.s
+
+    def reasons(self, features: dict) -> list:
+        return [{"feature": "fitness"}]
+
+
+def test_second_look_calibration_reports_and_calibration_json_decides(pipe):
+    """With SECOND_LOOK_CALIBRATION, every answer of a second-look request (first pass ok, kept or taken) reads its
+    confidence, status and reasons from it; which pass answers is still decided by calibration.json. Requests the
+    second look does not serve (priors, polish, second_look=False) keep calibration.json's."""
+    src, ref = _case()
+    n = _n_fine(pipe, src)
+    pipe.second_look = "swap"
+    pipe.second_look_calibration = _Reports(0.77, "uncertain")
+    for first, second, want in ((0.1, 0.6, "taken"), (0.5, 0.4, "kept")):
+        pipe.calibration = _ByDirection(n, first=first, second=second)
+        r = pipe.register(src, ref, num_hypotheses=1, escalate_to=None)
+        assert (r.second_look, r.confidence, r.status) == (want, 0.77, "uncertain")
+        assert r.trust_reasons == [{"feature": "fitness"}]
+    pipe.calibration = _ByDirection(n, first=0.9, second=0.95)
+    pipe.calibration.status = lambda confidence: "ok"
+    r = pipe.register(src, ref, num_hypotheses=1, escalate_to=None)
+    assert (r.second_look, r.confidence, r.status) == (None, 0.77, "uncertain")   # not run, still reported
+    pipe.calibration = _ByDirection(n, first=0.1, second=0.9)
+    for kw in ({"prior": Prior(dof="3")}, {"second_look": False}, {"polish": lambda t, refine: t}):
+        r = pipe.register(src, ref, num_hypotheses=1, escalate_to=None, **kw)
+        assert (r.second_look, r.confidence, r.status) == (None, 0.1, "failed"), kw
+    pipe.second_look = None                          # off: calibration.json's, the file is not used
+    assert pipe.register(src, ref, num_hypotheses=1, escalate_to=None).confidence == 0.1
+
+
+def test_calibration_mismatch_and_setting(tmp_path):
+    import shutil
     pipe = RegistrationPipeline.load(GOLDEN, threads=1)
     n = len(FEATURES)
     cal = Calibration(features=list(FEATURES), mean=[0.0] * n, std=[1.0] * n, weights=[0.1] * n, bias=0.0,
                       thresholds={"failed": 0.2, "ok": 0.8})
     pipe.calibration, pipe.second_look = replace(cal, meta={}), "swap"
-    assert "--second-look swap" in pipe.calibration_mismatch()
-    pipe.calibration = replace(cal, meta={"second_look": "swap"})
+    assert pipe.second_look_calibration is None
+    assert "without calibration-second-look.json" in pipe.calibration_mismatch()
+    assert "--second-look swap --collect-with" in pipe.calibration_mismatch()
+    sl = replace(cal, meta={"second_look": "swap", "collected_with": {"thresholds": dict(cal.thresholds)}})
+    pipe.second_look_calibration = sl
     assert pipe.calibration_mismatch() is None
-    pipe.second_look = None
+    pipe.second_look_calibration = replace(sl, meta={**sl.meta, "collected_with": {"thresholds": {"ok": 0.5}}})
+    assert "another calibration.json decided" in pipe.calibration_mismatch()
+    pipe.second_look_calibration = replace(sl, meta={})
+    assert "collected with second_look=none" in pipe.calibration_mismatch()
+    pipe.second_look = None                          # off: the second-look file does not matter
+    assert pipe.calibration_mismatch() is None
+    pipe.calibration = replace(cal, meta={"second_look": "swap"})   # a calibration.json fit on second looks
     assert "second_look=swap" in pipe.calibration_mismatch()
+    # load() reads the file beside calibration.json, and refuses a broken one
+    d = tmp_path / "m"
+    shutil.copytree(GOLDEN, d)
+    cal.save(d / "calibration-second-look.json")
+    assert RegistrationPipeline.load(d, threads=1).second_look_calibration is None   # nothing decided: unused
+    cal.save(d / "calibration.json")
+    assert RegistrationPipeline.load(d, threads=1).second_look_calibration.thresholds == cal.thresholds
+    (d / "calibration-second-look.json").write_text("{}")
+    from service.errors import ModelContractError
+    with pytest.raises(ModelContractError, match="calibration-second-look.json"):
+        RegistrationPipeline.load(d, threads=1)
     for value, want in (("none", None), ("swap", "swap")):
         clients = make_client(GOLDEN, ort_threads=1, second_look=value)
         try:
