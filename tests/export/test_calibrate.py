@@ -24,6 +24,7 @@ class _Result:
     def __init__(self, features: dict[str, float]) -> None:
         self.trust_features = features
         self.transformation = np.eye(4)
+        self.confidence, self.status = 0.5, "uncertain"
 
 
 def _pairs(n: int, first: int = 50_000) -> list[dict[str, Any]]:
@@ -55,11 +56,15 @@ def stand_in(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> dict[str, Any]:
             self.second_look = None
 
         def register(self, src: np.ndarray, ref: np.ndarray, seed: int = 0) -> _Result:
-            rng = np.random.default_rng(len(seen.setdefault("calls", [])))
-            seen["calls"].append(1)
             seen["one_shot"] = getattr(self, "one_shot", "unset")
             seen["second_look"] = getattr(self, "second_look", "unset")
-            return _Result({k: float(rng.normal()) for k in FEATURES})
+            first = self._register_once(src, ref)[0]         # as the real one: one pass, a second with the look
+            return self._register_once(ref, src)[0] if self.second_look else first
+
+        def _register_once(self, src: np.ndarray, ref: np.ndarray) -> tuple[_Result, None]:
+            rng = np.random.default_rng(len(seen.setdefault("calls", [])))
+            seen["calls"].append(1)
+            return _Result({k: float(rng.normal()) for k in FEATURES}), None
 
     class Manifest:
         version = "0.0.0"
@@ -135,6 +140,19 @@ def test_from_rows_takes_several_collections_and_refuses_a_scene_in_two(
     assert merged.meta["pairs"] == n_a + n_b and len(merged.meta["collections"]) == 2
     with pytest.raises(SystemExit, match="scenes also in an earlier"):
         _run(monkeypatch, "--model-dir", str(d), "--folds", "2", "--from-rows", str(a), str(a))
+    # the files must describe one pipeline; second-look answers refit into their own file
+    marked = {}
+    for p, look in ((a, "swap"), (b, "swap")):
+        saved = json.loads(p.read_text())
+        saved["meta"]["second_look"] = look
+        marked[p] = d / f"sl-{p.name}"
+        marked[p].write_text(json.dumps(saved))
+    with pytest.raises(SystemExit, match="different second_look"):
+        _run(monkeypatch, "--model-dir", str(d), "--folds", "2", "--from-rows", str(a), str(marked[b]))
+    before = (d / "calibration.json").read_text()
+    _run(monkeypatch, "--model-dir", str(d), "--folds", "2", "--from-rows", str(marked[a]), str(marked[b]))
+    assert (d / "calibration.json").read_text() == before
+    assert Calibration.load(d / "calibration-second-look.json").meta["second_look"] == "swap"
 
 
 def test_one_shot_collects_with_that_pipeline_and_records_it(
@@ -165,3 +183,11 @@ def test_second_look_needs_a_calibration_to_collect_with_and_is_recorded(
     sl = json.loads((d / "calibration-second-look.json").read_text())
     assert sl["meta"]["second_look"] == "swap"
     assert sl["meta"]["collected_with"]["thresholds"] == json.loads(single)["thresholds"]
+    # --rows-out keeps each pass of a second-look request, for studies of its decision
+    rows = d / "rows.json"
+    _run(monkeypatch, *base, "--second-look", "swap", "--collect-with", str(d / "calibration.json"),
+         "--rows-out", str(rows))
+    looks = [it["looks"] for it in json.loads(rows.read_text())["rows"]]
+    assert len(looks) == 40 and all(len(lk) == 2 for lk in looks)
+    assert {"features", "confidence", "status", "correct", "rot_to_first_deg", "move_to_first_m"} <= set(looks[0][1])
+    assert looks[0][0]["rot_to_first_deg"] == 0.0
