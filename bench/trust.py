@@ -29,7 +29,7 @@ from rigid import run_open3d  # noqa: E402
 from bench.common import add_pipeline_switches  # noqa: E402
 
 from models.data.synthetic import TEST_SEEDS  # noqa: E402
-from models.data.trust_pairs import is_correct, trust_pairs  # noqa: E402
+from models.data.trust_pairs import is_correct, pass_looks, record_passes, trust_pairs  # noqa: E402
 from service.pipeline import RegistrationPipeline  # noqa: E402
 from service.pipeline.trust import auroc, reliability  # noqa: E402
 from service.settings import DEFAULT_MODEL_DIR  # noqa: E402
@@ -56,12 +56,16 @@ def main() -> None:
     pairs = trust_pairs(range(TEST_SEEDS.start + args.seed_offset, TEST_SEEDS.stop), args.pairs, args.non_overlap,
                         np.random.default_rng(11))
     rows: list[dict[str, Any]] = []
+    passes = record_passes(pipe)
     for k, p in enumerate(pairs):
+        passes.clear()
         r = pipe.register(p["src"], p["ref"], seed=0)
         row = {"name": p["name"], "overlapping": p["overlapping"], "overlap": round(p["overlap"], 4),
                "correct": is_correct(r.transformation, p["gt"]), "confidence": r.confidence, "status": r.status,
                "estimated_overlap": r.estimated_overlap, "fitness": r.fitness, "ambiguity": r.ambiguity,
                "trust_features": {k: round(v, 6) for k, v in r.trust_features.items()}}
+        if pipe.second_look:
+            row["second_look"], row["looks"] = r.second_look, pass_looks(passes, p["gt"])
         if o3d is not None:
             o = o3d(p)
             row["open3d"] = {"correct": is_correct(o["T"], p["gt"]), "fitness": o["fitness"],
@@ -90,7 +94,9 @@ def main() -> None:
     summary["targets"] = targets(summary)
     res = {"summary": summary, "rows": rows,
            "meta": {"model": pipe.manifest.model_name, "version": pipe.manifest.version,
-                    "calibration": pipe.calibration.meta, "machine": f"{platform.machine()}",
+                    "calibration": pipe.calibration.meta,
+                    "second_look_calibration": getattr(pipe.second_look_calibration, "meta", None)
+                    if pipe.second_look else None, "machine": f"{platform.machine()}",
                     "command": "python bench/trust.py " + " ".join(sys.argv[1:])}}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(res, indent=1) + "\n")

@@ -38,7 +38,6 @@ import json
 import sys
 import time
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -46,10 +45,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from models.data.synthetic import TRAIN_SEEDS  # noqa: E402
-from models.data.trust_pairs import is_correct, trust_pairs  # noqa: E402
+from models.data.trust_pairs import is_correct, pass_looks, record_passes, trust_pairs  # noqa: E402
 from service.pipeline import SECOND_LOOK_CALIBRATION, RegistrationPipeline  # noqa: E402
 from service.pipeline.manifest import ModelManifest  # noqa: E402
-from service.pipeline.pose import icp_method, rigid_inverse, rotation_error_deg  # noqa: E402
+from service.pipeline.pose import icp_method  # noqa: E402
 from service.settings import ONE_SHOT_SETTINGS, SECOND_LOOK_SETTINGS, Settings  # noqa: E402
 from service.pipeline.trust import (Calibration, auroc, choose_thresholds, feature_matrix,  # noqa: E402
                                     out_of_fold_confidence, reliability)
@@ -138,14 +137,14 @@ def collect(args: argparse.Namespace) -> tuple[list[dict], dict]:
     rng = np.random.default_rng(7)
     pairs = trust_pairs(range(args.first_seed, TRAIN_SEEDS.stop), args.pairs, args.non_overlap, rng)
     rows, labels, looks = [], [], []
-    passes = _record_passes(pipe)
+    passes = record_passes(pipe)
     t0 = time.time()
     for p in tqdm(pairs, desc="calibration pairs", unit="pair"):
         passes.clear()
         r = pipe.register(p["src"], p["ref"], seed=0)
         rows.append(r.trust_features)
         labels.append(is_correct(r.transformation, p["gt"]))
-        looks.append(_looks(passes, p["gt"]) if pipe.second_look else None)
+        looks.append(pass_looks(passes, p["gt"]) if pipe.second_look else None)
     meta = {"pairs": len(pairs), "non_overlapping": int(sum(not p["overlapping"] for p in pairs)),
             "correct": int(sum(labels)), "first_scene_seed": args.first_seed,
             "seed_range": "training (models.data.synthetic.TRAIN_SEEDS)", "model_version": pipe.manifest.version,
@@ -157,35 +156,6 @@ def collect(args: argparse.Namespace) -> tuple[list[dict], dict]:
     return [{"name": p["name"], "overlapping": p["overlapping"], "overlap": p["overlap"], "correct": bool(c),
              "features": r, **({"looks": lk} if lk is not None else {})}
             for p, c, r, lk in zip(pairs, labels, rows, looks)], meta
-
-
-def _record_passes(pipe: RegistrationPipeline) -> list:
-    """Every pass ``pipe.register`` runs (the first, and the second look's when it runs), appended to the list
-    returned; for the rows' ``looks`` (studies of the second look's decision without re-running it)."""
-    passes: list = []
-    once = pipe._register_once
-
-    def recording(*a: Any, **kw: Any) -> Any:
-        out = once(*a, **kw)
-        passes.append(out[0])
-        return out
-    pipe._register_once = recording  # type: ignore[method-assign]
-    return passes
-
-
-def _looks(passes: list, gt: np.ndarray | None) -> list[dict]:
-    """Each pass of one second-look request: its trust features, confidence, status, whether its pose (source ->
-    target; the second pass's inverted) is correct, and the rotation (deg) / translation (m) between it and the
-    first pass's pose."""
-    poses = [q.transformation if k == 0 else rigid_inverse(q.transformation) for k, q in enumerate(passes)]
-    out = []
-    for q, t in zip(passes, poses):
-        d = np.linalg.inv(poses[0]) @ t
-        out.append({"features": q.trust_features, "confidence": q.confidence, "status": q.status,
-                    "correct": bool(is_correct(t, gt)),
-                    "rot_to_first_deg": round(float(rotation_error_deg(d[:3, :3], np.eye(3))), 3),
-                    "move_to_first_m": round(float(np.linalg.norm(t[:3, 3] - poses[0][:3, 3])), 4)})
-    return out
 
 
 def fit(args: argparse.Namespace, items: list[dict], meta: dict) -> None:

@@ -11,7 +11,7 @@ from typing import Any, Iterable
 import numpy as np
 
 from models.data.synthetic import make_scene_fragments, random_rotation, sample_pairs
-from service.pipeline.pose import rotation_error_deg
+from service.pipeline.pose import rigid_inverse, rotation_error_deg
 
 
 def random_motion(rng: np.random.Generator, max_t: float = 2.0) -> np.ndarray:
@@ -62,3 +62,33 @@ def is_correct(est: np.ndarray, gt: np.ndarray | None, rre_max: float = 15.0, rt
         return False
     rre = rotation_error_deg(est[:3, :3], gt[:3, :3])
     return rre < rre_max and float(np.linalg.norm(est[:3, 3] - gt[:3, 3])) < rte_max
+
+
+def record_passes(pipe: Any) -> list:
+    """Every pass ``pipe.register`` runs (the first, and the second look's when it runs), appended to the list
+    returned (clear it before each request); for pass_looks."""
+    passes: list = []
+    once = pipe._register_once
+
+    def recording(*a: Any, **kw: Any) -> Any:
+        out = once(*a, **kw)
+        passes.append(out[0])
+        return out
+    pipe._register_once = recording  # type: ignore[method-assign]
+    return passes
+
+
+def pass_looks(passes: list, gt: np.ndarray | None) -> list[dict]:
+    """Each pass of one second-look request (record_passes): its trust features, confidence, status, whether
+    its pose (source -> target; the second pass's inverted) is correct, and the rotation (deg) / translation (m)
+    between it and the first pass's pose. In the rows of export/calibrate.py and bench/trust.py, so that the
+    second look's decision can be studied without re-running it."""
+    poses = [q.transformation if k == 0 else rigid_inverse(q.transformation) for k, q in enumerate(passes)]
+    out = []
+    for q, t in zip(passes, poses):
+        d = np.linalg.inv(poses[0]) @ t
+        out.append({"features": q.trust_features, "confidence": q.confidence, "status": q.status,
+                    "correct": bool(is_correct(t, gt)),
+                    "rot_to_first_deg": round(float(rotation_error_deg(d[:3, :3], np.eye(3))), 3),
+                    "move_to_first_m": round(float(np.linalg.norm(t[:3, 3] - poses[0][:3, 3])), 4)})
+    return out
