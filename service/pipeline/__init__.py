@@ -344,6 +344,8 @@ class RegistrationPipeline:
         if first.status in (None, "ok"):
             return self._reported(first)
         t0 = time.perf_counter()
+        if progress is not None:   # the second pass's stages read "second_look/<stage>" (a job's progress goes on)
+            kw["progress"] = lambda stage, done, total: progress(f"second_look/{stage}", done, total)
         try:
             again: RegistrationResult | None = self._register_once(
                 target, source, prior=None, max_superpoints=SECOND_LOOK_SUPERPOINTS, **kw)[0]

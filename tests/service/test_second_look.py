@@ -67,8 +67,12 @@ def test_taken_answer_is_inverted_and_reads_source_to_target(pipe):
     plain = pipe.register(src, ref, num_hypotheses=1, escalate_to=None)
     assert plain.second_look is None and "second_look" not in plain.timings_ms
     pipe.second_look = "swap"
-    r = pipe.register(src, ref, num_hypotheses=1, escalate_to=None)
+    stages: list[str] = []
+    r = pipe.register(src, ref, num_hypotheses=1, escalate_to=None, progress=lambda s, d, t: stages.append(s))
     assert r.second_look == "taken" and r.confidence == 0.6 and r.status == "failed"
+    first_pass = stages[:stages.index("second_look/preprocess")]      # the second pass's stages say so
+    assert first_pass[0] == "preprocess" and "preprocess" not in stages[len(first_pass):]
+    assert all(s.startswith("second_look/") for s in stages[len(first_pass):])
     assert r.timings_ms["second_look"] > 0 and r.timings_ms["total"] >= r.timings_ms["second_look"]
     again = pipe._register_once(ref, src, max_superpoints=SECOND_LOOK_SUPERPOINTS, num_steps=None, seed=0,
                                 voxel_size=None, refine=True, num_hypotheses=1, progress=None, prior=None,
