@@ -31,8 +31,8 @@ def run_meta(manifest: Any, **fields: Any) -> dict[str, Any]:
 def add_pipeline_switches(ap: Any, one_shot: bool = True) -> None:
     """``--one-shot`` (when ``one_shot``) and ``--second-look`` on the argparse parser ``ap``: the rigid
     pipeline's switches with the choices of DIFFREG_ONE_SHOT / DIFFREG_SECOND_LOOK and the served defaults."""
-    from service.settings import ONE_SHOT_SETTINGS, SECOND_LOOK_SETTINGS, Settings
-    served = {k: Settings.model_fields[k].default for k in ("one_shot", "second_look")}
+    from service.settings import ONE_SHOT_SETTINGS, SECOND_LOOK_SETTINGS, served_switches
+    served = served_switches()
     if one_shot:
         ap.add_argument("--one-shot", choices=ONE_SHOT_SETTINGS, default=served["one_shot"],
                         help=f"the one-shot hypothesis (DIFFREG_ONE_SHOT); default {served['one_shot']}, as served")

@@ -14,8 +14,9 @@ and how far it lies from the first pass's. For each rule, replayed on those pass
     pass answers), ``other_confidence`` (the confidence of the pass that does not answer; the answer's own when
     only one ran) and ``disagree`` (both ran and their poses differ by >= 15 deg or >= 0.3 m).
 
-The report calibration is fit as export/calibrate.py fits it (logistic + Platt on out-of-fold logits by scene,
-the failed threshold at --max-failed-correct of the out-of-fold correct answers) on the training rows, and then
+The report calibration is fit as export/calibrate.py fits it (Calibration.fit: logistic + Platt on out-of-fold
+logits by scene, the failed threshold at --max-failed-correct of the out-of-fold correct answers) on the
+training rows, and then
 judged on the held-out rows: answers right, AUROC, ECE, the share of right answers and of non-overlapping pairs
 that come back failed (targets <= 5 %, >= 90 %).
 """
@@ -33,8 +34,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench.common import write_results  # noqa: E402
-from service.pipeline.trust import (FEATURES, _fit_standardised, _sigmoid, auroc, choose_thresholds,  # noqa: E402
-                                    feature_matrix, out_of_fold_confidence, reliability)
+from export.calibrate import scene_group  # noqa: E402
+from service.pipeline.trust import (FEATURES, Calibration, auroc, feature_matrix,  # noqa: E402
+                                    out_of_fold_confidence, reliability)
 
 LOOK_FEATURES = ("taken", "other_confidence", "disagree")
 
@@ -52,10 +54,6 @@ def replay(row: dict[str, Any], margin: float) -> dict[str, Any]:
         "disagree": float(disagree)}}
 
 
-def scene_group(name: str) -> str:
-    return name.split("-vs-")[0]
-
-
 def judge(conf: np.ndarray, y: np.ndarray, none: np.ndarray, failed: float) -> dict[str, Any]:
     ece, _ = reliability(list(conf), list(y))
     return {"correct": int(y.sum()), "auroc": round(auroc(list(conf), list(y)), 4), "ece": round(ece, 4),
@@ -66,19 +64,20 @@ def judge(conf: np.ndarray, y: np.ndarray, none: np.ndarray, failed: float) -> d
 def study(train: list[dict], held: list[dict], margin: float, names: tuple[str, ...], budget: float,
           folds: int, l2: float) -> dict[str, Any]:
     tr = [replay(r, margin) for r in train]
-    x = feature_matrix([t["features"] for t in tr], names)
     y = np.array([t["correct"] for t in tr])
     groups = [scene_group(r["name"]) for r in train]
-    oof, (pa, pc) = out_of_fold_confidence(x, y.astype(np.float64), groups, folds, l2)
-    failed = choose_thresholds(oof, y, budget)["failed"]
-    mu, sd, w, b = _fit_standardised(x, y.astype(np.float64), l2)
+    cal = Calibration.fit([t["features"] for t in tr], y, {}, groups=groups, folds=folds, l2=l2,
+                          max_failed_correct=budget, names=names)
+    failed = cal.thresholds["failed"]
+    # the same out-of-fold confidences the fit read its threshold from (as export/calibrate.py's trade-off)
+    oof, _ = out_of_fold_confidence(feature_matrix([t["features"] for t in tr], names), y.astype(np.float64),
+                                    groups, folds, l2)
     out: dict[str, Any] = {"failed_threshold": failed,
                            "training_out_of_fold": judge(oof, y, np.array([not r["overlapping"] for r in train]),
                                                          failed)}
     if held:
         ho = [replay(r, margin) for r in held]
-        xh = feature_matrix([t["features"] for t in ho], names)
-        conf = _sigmoid(pa * ((xh - mu) / sd @ w + b) + pc)
+        conf = np.array([cal.confidence(t["features"]) for t in ho])
         out["held_out"] = judge(conf, np.array([t["correct"] for t in ho]),
                                 np.array([not r["overlapping"] for r in held]), failed)
         out["held_out"]["second_pass_answers"] = int(sum(t["features"]["taken"] for t in ho))

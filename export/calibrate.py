@@ -49,7 +49,7 @@ from models.data.trust_pairs import is_correct, pass_looks, record_passes, trust
 from service.pipeline import SECOND_LOOK_CALIBRATION, RegistrationPipeline  # noqa: E402
 from service.pipeline.manifest import ModelManifest  # noqa: E402
 from service.pipeline.pose import icp_method  # noqa: E402
-from service.settings import ONE_SHOT_SETTINGS, SECOND_LOOK_SETTINGS, Settings  # noqa: E402
+from service.settings import ONE_SHOT_SETTINGS, SECOND_LOOK_SETTINGS, served_switches  # noqa: E402
 from service.pipeline.trust import (Calibration, auroc, choose_thresholds, feature_matrix,  # noqa: E402
                                     out_of_fold_confidence, reliability)
 
@@ -61,7 +61,7 @@ def main() -> None:
     ap.add_argument("--non-overlap", type=float, default=0.2)
     ap.add_argument("--first-seed", type=int, default=50_000, help="first training-range scene seed used")
     ap.add_argument("--threads", type=int, default=2)
-    served = {k: Settings.model_fields[k].default for k in ("one_shot", "second_look")}
+    served = served_switches()
     ap.add_argument("--one-shot", choices=ONE_SHOT_SETTINGS, default=served["one_shot"],
                     help="collect the answers of a pipeline with the one-shot hypothesis (serve it with the same "
                          f"DIFFREG_ONE_SHOT); default {served['one_shot']}, as served")

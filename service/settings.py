@@ -67,3 +67,9 @@ class Settings(BaseSettings):
 
 def get_settings() -> Settings:
     return Settings()
+
+
+def served_switches() -> dict[str, str]:
+    """The defaults of DIFFREG_ONE_SHOT / DIFFREG_SECOND_LOOK (as served), keyed one_shot / second_look: what the
+    scripts' --one-shot / --second-look default to (bench.common.add_pipeline_switches, export/calibrate.py)."""
+    return {k: Settings.model_fields[k].default for k in ("one_shot", "second_look")}

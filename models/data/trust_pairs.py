@@ -84,9 +84,10 @@ def pass_looks(passes: list, gt: np.ndarray | None) -> list[dict]:
     between it and the first pass's pose. In the rows of export/calibrate.py and bench/trust.py, so that the
     second look's decision can be studied without re-running it."""
     poses = [q.transformation if k == 0 else rigid_inverse(q.transformation) for k, q in enumerate(passes)]
+    to_first = rigid_inverse(poses[0])
     out = []
     for q, t in zip(passes, poses):
-        d = np.linalg.inv(poses[0]) @ t
+        d = to_first @ t
         out.append({"features": q.trust_features, "confidence": q.confidence, "status": q.status,
                     "correct": bool(is_correct(t, gt)),
                     "rot_to_first_deg": round(float(rotation_error_deg(d[:3, :3], np.eye(3))), 3),

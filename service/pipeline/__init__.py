@@ -127,6 +127,13 @@ class RegistrationResult:
     second_look: str | None = None              # None: none ran; "kept": it ran, this pass's answer kept; "taken"
 
 
+def _switch(name: str, mode: str | None, modes: tuple[str | None, ...]) -> str | None:
+    """A pipeline switch's value (one_shot, second_look): ``mode`` checked against ``modes``; "none" is None."""
+    if mode not in modes:
+        raise ValueError(f"{name} {mode!r}: one of {modes}")
+    return None if mode == "none" else mode
+
+
 def _inverted(again: RegistrationResult, first: RegistrationResult,
               fit_first: Callable[[NDArray[np.float64]], tuple[float, float]]) -> RegistrationResult:
     """The second look's answer (target registered to source) as an answer source -> target: poses inverted,
@@ -241,9 +248,7 @@ class RegistrationPipeline:
 
     @one_shot.setter
     def one_shot(self, mode: str | None) -> None:
-        if mode not in ONE_SHOT_MODES:
-            raise ValueError(f"one_shot {mode!r}: one of {ONE_SHOT_MODES}")
-        self._one_shot = None if mode == "none" else mode
+        self._one_shot = _switch("one_shot", mode, ONE_SHOT_MODES)
 
     @property
     def second_look(self) -> str | None:
@@ -255,9 +260,7 @@ class RegistrationPipeline:
 
     @second_look.setter
     def second_look(self, mode: str | None) -> None:
-        if mode not in SECOND_LOOK_MODES:
-            raise ValueError(f"second_look {mode!r}: one of {SECOND_LOOK_MODES}")
-        self._second_look = None if mode == "none" else mode
+        self._second_look = _switch("second_look", mode, SECOND_LOOK_MODES)
 
     def calibration_mismatch(self) -> str | None:
         """Why the calibrations do not describe the answers this pipeline gives, or None. calibration.json must

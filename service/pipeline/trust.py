@@ -330,13 +330,15 @@ class Calibration:
     @classmethod
     def fit(cls, rows: Sequence[dict[str, float]], correct: Sequence[bool], meta: dict[str, Any],
             groups: Sequence[Any] | None = None, folds: int = 5, l2: float = 1e-2,
-            max_failed_correct: float = 0.03, ok_precision: float = 0.95) -> "Calibration":
+            max_failed_correct: float = 0.03, ok_precision: float = 0.95,
+            names: Sequence[str] = FEATURES) -> "Calibration":
         """Fit on training pairs: the logistic regression on all rows; Platt scaling (a, c) on the out-of-fold
         logits (``folds`` folds, rows of one of ``groups``, e.g. a scene, kept together; default: every row its
         own group), and the thresholds (choose_thresholds) on the out-of-fold confidences, so that neither
         is tuned on the in-sample fit, which is more confident than it will be on new pairs.
-        ``meta["cross_validated"]`` records the out-of-fold AUROC, ECE and failed rates."""
-        x = feature_matrix(rows)
+        ``meta["cross_validated"]`` records the out-of-fold AUROC, ECE and failed rates. ``names``: the features
+        (FEATURES, the only ones ``load`` accepts; others for studies, bench/second_look_rows.py)."""
+        x = feature_matrix(rows, names)
         y = np.asarray(correct, dtype=np.float64)
         groups = list(range(len(rows))) if groups is None else list(groups)
         mu, sd, w, b = _fit_standardised(x, y, l2)
@@ -348,7 +350,7 @@ class Calibration:
             "auroc": auroc(conf, yb), "ece": ece,
             "failed_rate_correct": float(np.mean(conf[yb] < th["failed"])) if yb.any() else None,
             "failed_rate_wrong": float(np.mean(conf[~yb] < th["failed"])) if (~yb).any() else None}}
-        return cls(list(FEATURES), mu.tolist(), sd.tolist(), w.tolist(), b, th, meta, [pa, pc])
+        return cls(list(names), mu.tolist(), sd.tolist(), w.tolist(), b, th, meta, [pa, pc])
 
     def save(self, path: Path) -> None:
         path.write_text(json.dumps(asdict(self), indent=1) + "\n")
