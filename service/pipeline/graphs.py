@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import platform
 from typing import Any, Mapping
 
 import numpy as np
@@ -30,6 +31,22 @@ def fp_env() -> ctypes.Array[ctypes.c_char] | None:
         return None
     buf = ctypes.create_string_buffer(64)                 # >= sizeof(fenv_t) on every ABI we know
     return buf if _LIBM.fegetenv(buf) == 0 else None
+
+
+def fp_controls(env: ctypes.Array[ctypes.c_char]) -> bytes:
+    """The part of a saved environment that changes how arithmetic is done: on x86-64 (glibc's fenv_t) the x87
+    control word (bytes 0-1) and MXCSR (bytes 28-31) without its six sticky exception flags; on aarch64 the
+    FPCR (bytes 0-3). The rest of fenv_t is state, not settings: the exception flags any operation may raise,
+    and on x86-64 the x87 last-instruction and operand pointers (bytes 12-27), which change whenever x87 code
+    runs (a test comparing whole buffers failed once on byte 12 alone). Elsewhere: the whole buffer."""
+    raw = env.raw
+    machine = platform.machine().lower()
+    if machine in ("x86_64", "amd64") and len(raw) >= 32:
+        mxcsr = int.from_bytes(raw[28:32], "little") & ~0x3F
+        return raw[0:2] + mxcsr.to_bytes(4, "little")
+    if machine in ("aarch64", "arm64") and len(raw) >= 4:
+        return raw[0:4]
+    return raw
 
 
 def set_fp_env(env: ctypes.Array[ctypes.c_char] | None) -> None:
@@ -74,7 +91,7 @@ class OrtGraph:
             raise ModelContractError(f"{name}: onnxruntime cannot load {path}: {e}") from e
         finally:
             after = fp_env()
-            if caller_env is not None and after is not None and after.raw != caller_env.raw:
+            if caller_env is not None and after is not None and fp_controls(after) != fp_controls(caller_env):
                 _FLUSH_ENV[0] = after                    # what onnxruntime set: denormals flushed
             set_fp_env(caller_env)
         self.name = name

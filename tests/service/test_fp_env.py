@@ -6,6 +6,8 @@ SciPy call in that thread and in the threads it starts ran with denormals flushe
 crashed (SIGSEGV) building a tree on a real 3DMatch cloud."""
 from __future__ import annotations
 
+import ctypes
+import platform
 import subprocess
 import sys
 import threading
@@ -15,7 +17,7 @@ import numpy as np
 import pytest
 
 from service.pipeline import RegistrationPipeline
-from service.pipeline.graphs import fp_env
+from service.pipeline.graphs import fp_controls, fp_env
 from service.settings import DEFAULT_MODEL_DIR
 
 TINY = 5e-324                                  # the smallest float64 denormal
@@ -35,12 +37,33 @@ def test_loading_and_registering_leave_the_callers_floating_point_environment_al
     pipe.register(pts, pts + 0.01, num_hypotheses=2, escalate_to=None)
     assert denormals_survive(), "a request flushed denormals in the calling thread"
     if before is not None:
-        assert fp_env().raw == before.raw
+        assert fp_controls(fp_env()) == fp_controls(before)     # rounding, masks, flush-to-zero, DAZ
     seen: list[bool] = []
     t = threading.Thread(target=lambda: seen.append(denormals_survive()))    # threads inherit the environment
     t.start()
     t.join()
     assert seen == [True]
+
+
+def test_fp_controls_see_flush_to_zero_and_rounding_but_not_instruction_pointers():
+    """The comparison above must still catch what matters (FTZ / DAZ, rounding) and ignore what does not (the
+    x87 instruction pointer, sticky exception flags), or it is either blind or flaky."""
+    env = fp_env()
+    if env is None or platform.machine().lower() not in ("x86_64", "amd64"):
+        pytest.skip("the byte layout checked here is glibc's x86-64 fenv_t")
+    raw = bytearray(env.raw)
+
+    def with_(offset: int, value: int, size: int) -> ctypes.Array[ctypes.c_char]:
+        b = bytearray(raw)
+        b[offset:offset + size] = value.to_bytes(size, "little")
+        return ctypes.create_string_buffer(bytes(b), len(b))
+
+    mxcsr = int.from_bytes(raw[28:32], "little")
+    assert fp_controls(with_(12, 0xDEADBEEF, 4)) == fp_controls(env)             # x87 FIP
+    assert fp_controls(with_(28, mxcsr | 0x3F, 4)) == fp_controls(env)           # sticky flags
+    assert fp_controls(with_(28, mxcsr ^ 0x8040, 4)) != fp_controls(env)         # FTZ and DAZ
+    assert fp_controls(with_(28, mxcsr ^ 0x6000, 4)) != fp_controls(env)         # rounding
+    assert fp_controls(with_(0, int.from_bytes(raw[0:2], "little") ^ 0x0C00, 2)) != fp_controls(env)  # x87 rounding
 
 
 def test_the_graphs_still_run_with_denormals_flushed():
