@@ -4,7 +4,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 if TYPE_CHECKING:
     from service.pipeline import RegistrationResult
@@ -34,7 +34,7 @@ class RegisterOptions(BaseModel):
                       "optional depth) in a cloud (README: Image-to-cloud mode)")
     num_steps: int | None = Field(None, ge=1, le=100, description="DDIM steps S (default: the model's, see /models)")
     seed: int = Field(0, ge=0, le=2**32 - 1, description="seed of the initial noise and RANSAC (same seed, same answer)")
-    voxel_size: float | None = Field(None, ge=0.005, le=0.5,
+    voxel_size: float | None = Field(None, ge=0.005, le=0.5, allow_inf_nan=False,
                                      description="m; fine grid for ICP and fitness (the network's grids are fixed)")
     refine: bool = Field(True, description="ICP on the fine grid after RANSAC (point-to-plane; point-to-point "
                                            "with dof 4 / 3)")
@@ -49,7 +49,7 @@ class RegisterOptions(BaseModel):
 
 
     return_warped: bool = Field(False, description="mode=nonrigid: also return the warped source (source + flow)")
-    match_threshold: float | None = Field(None, ge=0.0, le=1.0, description="mode=nonrigid: plan mass a mutual-max "
+    match_threshold: float | None = Field(None, ge=0.0, le=1.0, allow_inf_nan=False, description="mode=nonrigid: plan mass a mutual-max "
                                           "entry needs to become a correspondence (default: the model's)")
     dof: int = Field(6, description="6: full rigid; 4: yaw about `gravity` + translation (both clouds "
                      "gravity-aligned); 3: translation only")
@@ -57,9 +57,9 @@ class RegisterOptions(BaseModel):
                                         "(default [0, 0, 1]), in both clouds' frames")
     init: list[list[float]] | None = Field(None, description="4x4 initial guess (source -> target); it competes "
                                            "as a hypothesis")
-    trust_radius: float | None = Field(None, gt=0, description="with init: discard answers whose translation is "
+    trust_radius: float | None = Field(None, gt=0, allow_inf_nan=False, description="with init: discard answers whose translation is "
                                        "farther than this from init's (same units as the clouds)")
-    trust_angle: float = Field(180.0, gt=0, le=180, description="with init: discard answers rotated more than this "
+    trust_angle: float = Field(180.0, gt=0, le=180, allow_inf_nan=False, description="with init: discard answers rotated more than this "
                                "(deg) from init's rotation")
     intrinsics: IntrinsicsModel | None = Field(None, description="mode=image_to_cloud (required): the image's "
                                                "{fx, fy, cx, cy} in pixels (a JSON object in a form field)")
@@ -69,6 +69,14 @@ class RegisterOptions(BaseModel):
                            "depth: depth = predict a depth map, then register it in 3-D (the default when the "
                            "server has the depth model); matching = learned 2-D / 3-D matches + PnP; auto = the "
                            "server's default (see /readyz image_to_cloud.rgb.routes)")
+
+    @field_validator("num_steps", "seed", "timeout_ms", "num_hypotheses", "dof", mode="before")
+    @classmethod
+    def _not_a_boolean(cls, v: Any) -> Any:
+        """JSON true / false would pass as 1 / 0 (pydantic's lax int); a client that sends one has a bug."""
+        if isinstance(v, bool):
+            raise ValueError("must be an integer, not a boolean")
+        return v
 
     @model_validator(mode="after")
     def _check_prior(self) -> "RegisterOptions":

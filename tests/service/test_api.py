@@ -140,6 +140,11 @@ def test_register_tiny_extent_is_422(client):
     (json.dumps({"source": [[0, 0, 0]] * 20, "target": [[0, 0, 0]] * 20, "seed": -1}).encode(), "seed"),
     (json.dumps({"source": [[0, 0, 0]] * 20, "target": [[0, 0, 0]] * 20, "num_hypotheses": 0}).encode(), "num_hypotheses"),
     (json.dumps({"source": [[0, 0, 0]] * 20, "target": [[0, 0, 0]] * 20, "num_hypotheses": 99}).encode(), "num_hypotheses"),
+    (json.dumps({"source": [[0, 0, 0]] * 20, "target": [[0, 0, 0]] * 20, "num_steps": True}).encode(), "not a boolean"),
+    (json.dumps({"source": [[0, 0, 0]] * 20, "target": [[0, 0, 0]] * 20, "seed": False}).encode(), "not a boolean"),
+    (json.dumps({"source": [[0, 0, 0]] * 20, "target": [[0, 0, 0]] * 20, "voxel_size": float("nan")}).encode(), "finite"),
+    (json.dumps({"source": [[0, 0, 0]] * 20, "target": [[0, 0, 0]] * 20, "init": [[1, 0, 0, 0], [0, 1, 0, 0],
+                 [0, 0, 1, 0], [0, 0, 0, 1]], "trust_radius": float("inf")}).encode(), "finite"),
 ])
 def test_register_bad_json_is_422(client, payload, needle):
     body = is_problem(client.post("/register", content=payload, headers={"content-type": "application/json"}), 422)
