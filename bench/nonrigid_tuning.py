@@ -6,6 +6,10 @@ Sweeps ``match_threshold`` without the local-consistency filter, with it, and wi
 (``flow.refine``: each anchor's target from its local rigid motion), at S = 1 on pairs from sequences 90,000..
 (training seed range, past the sequences trained on) and reports IR / NFMR / AccS / AccR per setting. The
 exported defaults (``--set flow....`` in ``make export-nonrigid``) are the best NFMR + IR here.
+
+``--seeds trained`` takes the pairs from the sequences the committed model was trained on (0..599) instead: does
+the model fit its own training shapes better than unseen ones (overfitting: more data would help) or not
+(underfitting: a bigger or different model would)?
 """
 from __future__ import annotations
 
@@ -26,6 +30,7 @@ from service.pipeline.nonrigid import NonRigidPipeline  # noqa: E402
 from service.settings import DEFAULT_NONRIGID_MODEL_DIR  # noqa: E402
 
 TUNING_SEEDS = range(90_000, 91_000)
+TRAINED_SEEDS = range(0, 600)            # the committed model's training sequences (README, Non-rigid mode)
 
 
 def main() -> None:
@@ -33,11 +38,14 @@ def main() -> None:
     ap.add_argument("--model-dir", type=Path, default=DEFAULT_NONRIGID_MODEL_DIR)
     ap.add_argument("--pairs-per-split", type=int, default=20)
     ap.add_argument("--thresholds", type=float, nargs="+", default=[0.0, 0.05, 0.1])
+    ap.add_argument("--seeds", choices=("tuning", "trained"), default="tuning",
+                    help="tuning: sequences 90,000.. (default); trained: the training sequences 0..599")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "nonrigid-tuning.json")
     args = ap.parse_args()
     pipe = NonRigidPipeline.load(args.model_dir, threads=args.threads)
-    pairs = {k: test_pairs(lo, hi, args.pairs_per_split, TUNING_SEEDS) for k, (lo, hi) in MATCH_SPLITS.items()}
+    seeds = TRAINED_SEEDS if args.seeds == "trained" else TUNING_SEEDS
+    pairs = {k: test_pairs(lo, hi, args.pairs_per_split, seeds) for k, (lo, hi) in MATCH_SPLITS.items()}
     rows = []
     for consistency, refine in ((False, False), (True, False), (True, True)):
         pipe.flow_cfg.update(consistency=consistency, refine=refine)
@@ -56,7 +64,7 @@ def main() -> None:
             rows.append(row)
             print(json.dumps(row), flush=True)
     best = max(rows, key=lambda r: r["4dmatch"]["nfmr"] + r["4dlomatch"]["nfmr"] + r["4dmatch"]["ir"])
-    out = {"rows": rows, "best": best, "pairs_per_split": args.pairs_per_split, "seeds": "90000..",
+    out = {"rows": rows, "best": best, "pairs_per_split": args.pairs_per_split, "seeds": f"{seeds.start}..",
            "model": pipe.info()["model_name"] + " " + pipe.info()["version"],
            "command": "python bench/nonrigid_tuning.py " + " ".join(sys.argv[1:])}
     write_results(out, args.out)

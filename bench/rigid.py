@@ -55,7 +55,9 @@ def real_pairs(rng: np.random.Generator, motions: int) -> list[dict[str, Any]]:
             if motions:
                 m = random_motion(rng)
                 src, gt, name = apply_transform(m, src0), gt0 @ np.linalg.inv(m), f"{name}+moved{k}"
-            out.append({"name": name, "src": src, "ref": ref, "gt": gt, "overlap": p["overlap_gt_overlap_log"]})
+            # a 3DMatch fragment is in its first camera's frame, so that sensor sat at the origin (moved with it)
+            out.append({"name": name, "src": src, "ref": ref, "gt": gt, "overlap": p["overlap_gt_overlap_log"],
+                        "src_viewpoint": m[:3, 3].copy() if motions else np.zeros(3), "ref_viewpoint": np.zeros(3)})
     return out
 
 
@@ -74,7 +76,9 @@ def synthetic_pairs(count: int, lo: float, hi: float, rng: np.random.Generator,
                 break
             m = random_motion(rng)
             out.append({"name": f"scene{seed}", "src": apply_transform(m, p.src.astype(np.float64)),
-                        "ref": p.ref.astype(np.float64), "gt": p.T_src_to_ref @ np.linalg.inv(m), "overlap": p.overlap})
+                        "ref": p.ref.astype(np.float64), "gt": p.T_src_to_ref @ np.linalg.inv(m), "overlap": p.overlap,
+                        # fragments are fused in their first camera's frame: that sensor's position, moved with it
+                        "src_viewpoint": m[:3, 3].copy(), "ref_viewpoint": np.zeros(3)})
     return out
 
 
