@@ -20,7 +20,8 @@ points (2.5 cm grid, every second point) that fall in a ray bin of the other clo
 
 Rule: keep the answer when its violation is at most tau; otherwise, of all poses at most tau, the one of best
 calibrated confidence (or, ``by_fit``, best fitness); none: the answer. Reported per tau, with the served recall
-and the oracle over those poses (the ceiling of any judge of them).
+and the oracle over those poses (the ceiling of any judge of them). ``real_truth``: the truth's violation on the
+real 3DMatch pairs as given (the sensor at each fragment's origin), when ../shared/data/real is there.
 """
 from __future__ import annotations
 
@@ -37,6 +38,7 @@ sys.path.insert(0, str(ROOT))
 
 from bench.common import run_meta, write_results  # noqa: E402
 from bench.rigid_candidates_probe import TOP, calibrated_pipeline, candidates, probe_splits  # noqa: E402
+from bench.rigid import REAL, real_pairs  # noqa: E402
 from bench.rigid_symmetry_probe import ok  # noqa: E402
 from service.pipeline.pose import apply_transform, fitness_rmse, rigid_inverse  # noqa: E402
 from service.settings import DEFAULT_MODEL_DIR  # noqa: E402
@@ -74,6 +76,12 @@ class RangeImage:
 
 def pose_violation(t: F64, src: F64, ref: F64, src_img: RangeImage, ref_img: RangeImage, tol: float) -> float:
     return max(ref_img.violation(apply_transform(t, src), tol), src_img.violation(apply_transform(rigid_inverse(t), ref), tol))
+
+
+def voxel_grid(points: F64, voxel: float = 0.025) -> F64:
+    """One point per occupied ``voxel`` (the judge's fine grid, every second point, as for the synthetic pairs)."""
+    keys = np.floor(points / voxel).astype(np.int64)
+    return points[np.sort(np.unique(keys, axis=0, return_index=True)[1])][::2]
 
 
 def collect(pipe: Any, p: dict[str, Any]) -> dict[str, Any]:
@@ -141,6 +149,15 @@ def main() -> None:
                                   for t in TAUS}}
         out["splits"][name], out["per_pair"][name] = summary, per
         print(name, summary, flush=True)
+    if (REAL / "pairs.json").exists():
+        out["real_truth"] = {}
+        for p in real_pairs(np.random.default_rng(0), motions=0):
+            src, ref = voxel_grid(p["src"]), voxel_grid(p["ref"])
+            out["real_truth"][p["name"]] = {
+                f"{res}:{tol}": round(pose_violation(p["gt"], src, ref, RangeImage(src, p["src_viewpoint"], res),
+                                                     RangeImage(ref, p["ref_viewpoint"], res), tol), 4)
+                for res in args.res for tol in args.tol}
+        print("real_truth", out["real_truth"], flush=True)
     out["meta"] = run_meta(pipe.manifest, rel=REL, top=TOP, more=MORE, taus=list(TAUS))
     write_results(out, args.out)
 
