@@ -118,6 +118,24 @@ def synthetic_cases(count: int, width: int, height: int, cloud_points: int, star
     return out
 
 
+def add_view_arguments(ap: argparse.ArgumentParser, seeds: str, first: int, threads: int) -> None:
+    """The view-sweep options of the RGB-D probes: --model-dir, --seeds train|test, --first, --views, --threads."""
+    ap.add_argument("--model-dir", type=Path, default=DEFAULT_MODEL_DIR)
+    ap.add_argument("--seeds", choices=("train", "test"), default=seeds,
+                    help="train: development views (TRAIN_SEEDS); test: held-out views (TEST_SEEDS)")
+    ap.add_argument("--first", type=int, default=first, help="first view: SEEDS[first]")
+    ap.add_argument("--views", type=int, default=120)
+    ap.add_argument("--threads", type=int, default=threads, help="the service's ORT threads")
+
+
+def view_cases(args: argparse.Namespace) -> tuple[list[dict[str, Any]], str]:
+    """The 640x480 views with 200 k-point clouds that add_view_arguments' options name, and their description."""
+    from models.data.rgbd import TEST_SEEDS, TRAIN_SEEDS
+    seeds = TRAIN_SEEDS if args.seeds == "train" else TEST_SEEDS
+    name = f"models.data.rgbd.{args.seeds.upper()}_SEEDS[{args.first}:{args.first + args.views}]"
+    return synthetic_cases(args.views, 640, 480, 200_000, start=args.first, seeds=seeds), name
+
+
 def real_cases(motions: int) -> list[dict[str, Any]]:
     from PIL import Image
 

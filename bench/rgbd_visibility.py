@@ -25,11 +25,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench.common import pyplot, run_meta, write_results  # noqa: E402
-from bench.image_to_cloud import RMSE_MAX, pose_errors, synthetic_cases  # noqa: E402
-from models.data.rgbd import TEST_SEEDS, TRAIN_SEEDS  # noqa: E402
+from bench.image_to_cloud import RMSE_MAX, add_view_arguments, pose_errors, view_cases  # noqa: E402
 from service.pipeline import RegistrationPipeline  # noqa: E402
 from service.pipeline.image_to_cloud import ImageToCloudPipeline  # noqa: E402
-from service.settings import DEFAULT_MODEL_DIR  # noqa: E402
 
 SETTINGS = {"without": False, "with": True}
 
@@ -72,16 +70,11 @@ def plot(results: dict[str, Any], path: Path) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--model-dir", type=Path, default=DEFAULT_MODEL_DIR)
-    ap.add_argument("--seeds", choices=("train", "test"), default="test")
-    ap.add_argument("--first", type=int, default=80, help="first view: SEEDS[first]")
-    ap.add_argument("--views", type=int, default=120)
-    ap.add_argument("--threads", type=int, default=1, help="the service's ORT threads")
+    add_view_arguments(ap, seeds="test", first=80, threads=1)
     ap.add_argument("--out", type=Path, default=None, help="default bench/results/rgbd_visibility-<seeds><first>.json")
     args = ap.parse_args()
     pipe = ImageToCloudPipeline(RegistrationPipeline.load(args.model_dir, args.threads))
-    seeds = TRAIN_SEEDS if args.seeds == "train" else TEST_SEEDS
-    cases = synthetic_cases(args.views, 640, 480, 200_000, start=args.first, seeds=seeds)
+    cases, views = view_cases(args)
     per_view: list[dict[str, Any]] = []
     for i, c in enumerate(cases):
         row: dict[str, Any] = {"seed": int(c["seed"]), "overlap": round(float(c["overlap"]), 4)}
@@ -101,8 +94,7 @@ def main() -> None:
               + f" shift {row['with']['shift_m']:.2f} m", flush=True)
     summary = summarise(per_view)
     print(summary)
-    meta = run_meta(pipe.rigid.manifest, views=f"models.data.rgbd.{args.seeds.upper()}_SEEDS[{args.first}:"
-                    f"{args.first + args.views}]", ort_threads=args.threads,
+    meta = run_meta(pipe.rigid.manifest, views=views, ort_threads=args.threads,
                     criteria=f"RMSE < {RMSE_MAX} m over the cloud points")
     out = args.out or ROOT / "bench" / "results" / f"rgbd_visibility-{args.seeds}{args.first}.json"
     write_results({"summary": summary, "per_view": per_view, "meta": meta}, out, plot)

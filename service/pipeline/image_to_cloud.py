@@ -350,6 +350,9 @@ class ImageToCloudPipeline:
         # RGB-D: check the answer against the camera's own view (service.pipeline.visibility). Off: on held-out
         # views it lost more answers than it rescued (bench/rgbd_visibility.py: +3 / -4 and +0 / -2 of 120)
         self.visibility = False
+        # RGB-D: let the rigid pipeline's second look (its DIFFREG_SECOND_LOOK setting) run on the depth frame too.
+        # Off: see bench/rgbd_second_look.py and the README (Image-to-cloud mode)
+        self.second_look = False
         rgb = mono if mono is not None else i2c
         self.manifest = rigid.manifest if rgb is None else rgb.manifest   # what /models shows for the mode
 
@@ -442,7 +445,7 @@ class ImageToCloudPipeline:
                 return self.rigid.register(pts * c, cloud, num_steps=num_steps, seed=seed, voxel_size=voxel_size,
                                            refine=refine, num_hypotheses=num_hypotheses, progress=tick,
                                            escalate_to=escalate_to if len(coarse) == 1 else None, polish=polish,
-                                           second_look=False)   # not measured on depth frames (README)
+                                           second_look=self.second_look and mono is None)
             except BadInput as e:                                          # name the upload it came from
                 if e.field == "source":
                     what, fld = ("depth (back-projected):", "depth") if mono is None else \
