@@ -385,3 +385,27 @@ def test_visibility_check_runs_only_when_switched_on_and_keeps_a_right_answer():
     gt, est = s.T_cloud_to_camera, on.transformation
     diff = (s.cloud @ est[:3, :3].T + est[:3, 3]) - (s.cloud @ gt[:3, :3].T + gt[:3, 3])
     assert float(np.sqrt((diff ** 2).sum(1).mean())) < 0.1
+
+
+def test_rgbd_second_look_is_passed_to_the_rigid_pipeline_only_when_switched_on():
+    """ImageToCloudPipeline.second_look (off: bench/rgbd_second_look.py) is what the depth frame's rigid registration
+    is asked for; the rigid pipeline's own setting still decides whether a second look exists at all."""
+    seen: list[bool] = []
+
+    class Rigid:
+        manifest = None
+
+        def register(self, *a, second_look: bool = True, **kw):
+            seen.append(second_look)
+            raise RuntimeError("stop here")
+
+    pipe = ImageToCloudPipeline.__new__(ImageToCloudPipeline)
+    pipe.rigid, pipe.second_look = Rigid(), False
+    k = Intrinsics(100.0, 100.0, 16.0, 12.0)
+    pts, pix = np.random.default_rng(0).uniform(1, 2, (50, 3)), np.zeros((50, 2))
+    img = np.zeros((24, 32, 3), np.uint8)
+    for switch in (False, True):
+        pipe.second_look = switch
+        with pytest.raises(RuntimeError, match="stop here"):
+            pipe._lifted_register(img, pts, k, pts, pix, None, 0, 3, True, None, lambda *a: None, None, {}, 0.0, None)
+    assert seen == [False, True]
