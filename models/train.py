@@ -66,10 +66,10 @@ class TrainStep(nn.Module):
     """The whole training forward as one module, so DDP sees a single forward per step."""
 
     def __init__(self, model: DiffReg, alpha_bar: np.ndarray, noise_scale: float, noise: str = "rigid",
-                 rollout: float = 0.0) -> None:
+                 rollout: float = 0.0, nce_weight: float = 0.2) -> None:
         super().__init__()
         self.model, self.alpha_bar, self.noise_scale, self.noise = model, alpha_bar, noise_scale, noise
-        self.rollout = rollout
+        self.rollout, self.nce_weight = rollout, nce_weight
 
     def forward(self, b: dict[str, torch.Tensor], t: int, g: torch.Generator) -> tuple[torch.Tensor, dict[str, float]]:
         m = self.model
@@ -88,7 +88,7 @@ class TrainStep(nn.Module):
         l_diff = focal_loss(x0, gt)
         l_single = focal_loss(single, gt)
         l_nce = matching_nce(scores, b["matches"])
-        return l_diff + l_single + 0.2 * l_nce, {"l_diff": l_diff.item(), "l_single": l_single.item(),
+        return l_diff + l_single + self.nce_weight * l_nce, {"l_diff": l_diff.item(), "l_single": l_single.item(),
                                                  "l_nce": l_nce.item()}
 
 
@@ -243,6 +243,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--init", type=Path, default=None,
                     help="warm start: model weights from this checkpoint (fresh optimiser and LR schedule)")
     ap.add_argument("--warmup", type=int, default=300, help="linear LR warm-up steps")
+    ap.add_argument("--nce-weight", type=float, default=0.2,
+                    help="weight of the descriptor cross-entropy (l_nce) in the loss; every committed model: 0.2")
     ap.add_argument("--rollout", type=float, default=0.0,
                     help="probability of noising the model's own single-pass plan instead of E_0 (see TrainStep)")
     ap.add_argument("--bin-weights", type=float, nargs=3, default=None, metavar=("W_10_30", "W_30_60", "W_60_100"),
@@ -317,7 +319,8 @@ def main(argv: list[str] | None = None) -> None:
         opt.load_state_dict(ck["optimizer"])
         start = int(ck["step"])
     ab = alpha_bar_schedule(cfg.diffusion.num_train_timesteps, cfg.diffusion.beta_schedule, cfg.diffusion.cosine_s)
-    step_mod: nn.Module = TrainStep(model, ab, cfg.matching.noise_scale, cfg.matching.noise, args.rollout)
+    step_mod: nn.Module = TrainStep(model, ab, cfg.matching.noise_scale, cfg.matching.noise, args.rollout,
+                                    args.nce_weight)
     if world > 1:
         step_mod = nn.parallel.DistributedDataParallel(step_mod)
 
