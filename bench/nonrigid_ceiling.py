@@ -1,6 +1,6 @@
 """Is the non-rigid matcher the limit? Its post-processing fed the training labels, and the model on its own shapes.
 
-    python bench/nonrigid_ceiling.py     # -> bench/results/nonrigid_ceiling.json
+    python bench/nonrigid_ceiling.py     # -> bench/results/nonrigid_ceiling.json and .png
 
 Three rows per split (4DMatch-like, 4DLoMatch-like), the 4DMatch metrics of bench/nonrigid.py at S = 1:
 
@@ -27,7 +27,7 @@ from scipy.spatial import cKDTree
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.common import run_meta, write_results  # noqa: E402
+from bench.common import pyplot, run_meta, write_results  # noqa: E402
 from bench.nonrigid import correspondence_metrics, test_pairs  # noqa: E402
 from bench.nonrigid_tuning import TUNING_SEEDS  # noqa: E402
 from models.data.deforming import MATCH_SPLITS, DeformPair  # noqa: E402
@@ -67,6 +67,31 @@ def run(pipe: NonRigidPipeline, pairs: list[DeformPair], labels: bool) -> dict[s
     return {m: round(float(np.mean([x[m] for x in ms])), 4) for m in METRICS} | {"pairs": len(pairs)}
 
 
+def plot(results: dict[str, Any], path: Path) -> None:
+    """IR and NFMR of each row, per split, as grouped bars."""
+    plt = pyplot()
+    if plt is None:
+        return
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.6), sharey=True)
+    for ax, metric in zip(axes, ("ir", "nfmr")):
+        splits = list(results["splits"])
+        rows = list(results["splits"][splits[0]])
+        w = 0.8 / len(rows)
+        for k, row in enumerate(rows):
+            ax.bar(np.arange(len(splits)) + k * w, [results["splits"][s][row][metric] * 100 for s in splits], w,
+                   label=row)
+        ax.set_xticks(np.arange(len(splits)) + w * (len(rows) - 1) / 2, splits)
+        ax.set_title(metric.upper(), fontsize=10)
+        ax.set_ylim(0, 105)
+    axes[0].set_ylabel("%")
+    axes[0].legend(fontsize=8)
+    fig.suptitle(f"non-rigid: ground-truth superpoint matches vs {results['meta']['model']} "
+                 f"{results['meta']['version']}", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--model-dir", type=Path, default=DEFAULT_NONRIGID_MODEL_DIR)
@@ -85,7 +110,7 @@ def main() -> None:
         print(split, out["splits"][split], flush=True)
     out["meta"] = run_meta(pipe.manifest, trained_sequences=args.trained_sequences, num_steps=1,
                            match_radius_m=float(pipe.config["preprocess"]["match_radius"]))
-    write_results(out, args.out)
+    write_results(out, args.out, plot)
 
 
 if __name__ == "__main__":
