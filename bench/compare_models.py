@@ -8,6 +8,10 @@ Pairs: scenes 60,000.. (10-30 % overlap) and 61,000.. (> 30 %) of models.data.sy
 400 scenes the committed model was trained on and the 50,000.. scenes the trust calibration uses; each source
 in a random frame (the bench/rigid.py motion). Success = RRE < 15 deg and RTE < 0.3 m; the service defaults
 otherwise (K = 3 chains, seed 0).
+
+``--trained-scenes`` adds the same two splits drawn from scenes the committed model WAS trained on (0.. and 200..
+of its 400): recall much higher there than on the unseen training-range scenes would mean it overfits its scenes
+(more scene variety would help); about the same, that it underfits (a bigger or different model would).
 """
 from __future__ import annotations
 
@@ -28,6 +32,7 @@ from models.data.synthetic import TRAIN_SEEDS  # noqa: E402
 from service.pipeline import RegistrationPipeline  # noqa: E402
 
 SPLITS = {"train_range_overlap_10_30": (0.1, 0.3, 60_000), "train_range_overlap_30_100": (0.3, 1.01, 61_000)}
+TRAINED_SPLITS = {"trained_scenes_overlap_10_30": (0.1, 0.3, 0), "trained_scenes_overlap_30_100": (0.3, 1.01, 200)}
 
 
 def train_range_pairs(count: int, lo: float, hi: float, first: int, rng: np.random.Generator) -> list[dict[str, Any]]:
@@ -50,11 +55,18 @@ def main() -> None:
     ap.add_argument("--steps", type=int, nargs="+", default=[1, 20])
     ap.add_argument("--pairs-per-split", type=int, default=60)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--trained-scenes", action="store_true", help="also pairs of the committed model's own training "
+                    "scenes (0..399), to tell overfitting from underfitting")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "compare_models.json")
     args = ap.parse_args()
     from tqdm import tqdm
     rng = np.random.default_rng(11)
     splits = {k: train_range_pairs(args.pairs_per_split, lo, hi, first, rng) for k, (lo, hi, first) in SPLITS.items()}
+    all_splits = dict(SPLITS)
+    if args.trained_scenes:                      # drawn after the others, so those stay the same pairs
+        all_splits |= TRAINED_SPLITS
+        splits |= {k: train_range_pairs(args.pairs_per_split, lo, hi, first, rng)
+                   for k, (lo, hi, first) in TRAINED_SPLITS.items()}
     models = []
     for d in args.model_dir:
         pipe = RegistrationPipeline.load(d, threads=args.threads)
@@ -70,7 +82,7 @@ def main() -> None:
         models.append(entry)
     res = {"models": models, "meta": {"pairs_per_split": args.pairs_per_split, "steps": args.steps,
                                       "splits": {k: {"overlap": [lo, hi], "first_scene_seed": f}
-                                                 for k, (lo, hi, f) in SPLITS.items()},
+                                                 for k, (lo, hi, f) in all_splits.items()},
                                       "machine": machine(),
                                       "command": "python bench/compare_models.py " + " ".join(sys.argv[1:])}}
     write_results(res, args.out)
