@@ -37,6 +37,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench.common import run_meta, write_results  # noqa: E402
+from bench.nonrigid_probes import voxel_pick  # noqa: E402
 from bench.rigid_candidates_probe import TOP, calibrated_pipeline, candidates, probe_splits  # noqa: E402
 from bench.rigid import REAL, real_pairs  # noqa: E402
 from bench.rigid_symmetry_probe import ok  # noqa: E402
@@ -78,12 +79,6 @@ def pose_violation(t: F64, src: F64, ref: F64, src_img: RangeImage, ref_img: Ran
     return max(ref_img.violation(apply_transform(t, src), tol), src_img.violation(apply_transform(rigid_inverse(t), ref), tol))
 
 
-def voxel_grid(points: F64, voxel: float = 0.025) -> F64:
-    """One point per occupied ``voxel`` (the judge's fine grid, every second point, as for the synthetic pairs)."""
-    keys = np.floor(points / voxel).astype(np.int64)
-    return points[np.sort(np.unique(keys, axis=0, return_index=True)[1])][::2]
-
-
 def collect(pipe: Any, p: dict[str, Any]) -> dict[str, Any]:
     """One pair's poses (answer, truth, refined hypotheses and box turns), their confidences, fitness, rightness."""
     c = candidates(pipe, p)
@@ -99,10 +94,15 @@ def collect(pipe: Any, p: dict[str, Any]) -> dict[str, Any]:
             "src_vp": p["src_viewpoint"] - j.c_src, "ref_vp": p["ref_viewpoint"] - j.c_ref}
 
 
-def violations(c: dict[str, Any], res: float, tol: float) -> dict[str, list[float]]:
+def range_images(c: dict[str, Any], res: float) -> tuple[F64, F64, RangeImage, RangeImage]:
+    """The judge's fine clouds (every second point) and their range images from each sensor, at ``res`` degrees."""
     j = c["judge"]
     src, ref = j.src_f[::2], j.ref_f[::2]
-    s_img, r_img = RangeImage(src, c["src_vp"], res), RangeImage(ref, c["ref_vp"], res)
+    return src, ref, RangeImage(src, c["src_vp"], res), RangeImage(ref, c["ref_vp"], res)
+
+
+def violations(c: dict[str, Any], images: tuple[F64, F64, RangeImage, RangeImage], tol: float) -> dict[str, list[float]]:
+    src, ref, s_img, r_img = images
     return {k: [pose_violation(t, src, ref, s_img, r_img, tol) for t in v] for k, v in c["poses"].items()}
 
 
@@ -128,7 +128,8 @@ def main() -> None:
         rows, per = [], []
         for k, p in enumerate(pairs):
             c = collect(pipe, p)
-            vs = {f"{res}:{tol}": violations(c, res, tol) for res in args.res for tol in args.tol}
+            images = {res: range_images(c, res) for res in args.res}         # one per bin size, not per tolerance
+            vs = {f"{res}:{tol}": violations(c, images[res], tol) for res in args.res for tol in args.tol}
             rows.append((c, vs))
             per.append({"served": c["ok"]["served"][0], "oracle": any(any(x) for g, x in c["ok"].items() if g != "gt"),
                         "violation": {k: {"served": round(v["served"][0], 4), "gt": round(v["gt"][0], 4)} for k, v in vs.items()}})
@@ -152,10 +153,12 @@ def main() -> None:
     if (REAL / "pairs.json").exists():
         out["real_truth"] = {}
         for p in real_pairs(np.random.default_rng(0), motions=0):
-            src, ref = voxel_grid(p["src"]), voxel_grid(p["ref"])
+            # one point per 2.5 cm voxel (the judge's fine grid), every second one, as for the synthetic pairs
+            src, ref = (q[voxel_pick(q, 0.025)][::2] for q in (p["src"], p["ref"]))
+            images = {res: (RangeImage(src, p["src_viewpoint"], res), RangeImage(ref, p["ref_viewpoint"], res))
+                      for res in args.res}
             out["real_truth"][p["name"]] = {
-                f"{res}:{tol}": round(pose_violation(p["gt"], src, ref, RangeImage(src, p["src_viewpoint"], res),
-                                                     RangeImage(ref, p["ref_viewpoint"], res), tol), 4)
+                f"{res}:{tol}": round(pose_violation(p["gt"], src, ref, *images[res], tol), 4)
                 for res in args.res for tol in args.tol}
         print("real_truth", out["real_truth"], flush=True)
     out["meta"] = run_meta(pipe.manifest, rel=REL, top=TOP, more=MORE, taus=list(TAUS))
