@@ -89,7 +89,7 @@ class TrainStep(nn.Module):
         l_single = focal_loss(single, gt)
         l_nce = matching_nce(scores, b["matches"])
         return l_diff + l_single + self.nce_weight * l_nce, {"l_diff": l_diff.item(), "l_single": l_single.item(),
-                                                 "l_nce": l_nce.item()}
+                                                             "l_nce": l_nce.item()}
 
 
 @torch.no_grad()

@@ -49,18 +49,21 @@ class RegisterOptions(BaseModel):
 
 
     return_warped: bool = Field(False, description="mode=nonrigid: also return the warped source (source + flow)")
-    match_threshold: float | None = Field(None, ge=0.0, le=1.0, allow_inf_nan=False, description="mode=nonrigid: plan mass a mutual-max "
-                                          "entry needs to become a correspondence (default: the model's)")
+    match_threshold: float | None = Field(None, ge=0.0, le=1.0, allow_inf_nan=False,
+                                          description="mode=nonrigid: plan mass a mutual-max entry needs to become "
+                                          "a correspondence (default: the model's)")
     dof: int = Field(6, description="6: full rigid; 4: yaw about `gravity` + translation (both clouds "
                      "gravity-aligned); 3: translation only")
     gravity: list[float] | None = Field(None, min_length=3, max_length=3, description="up axis for dof=4 "
                                         "(default [0, 0, 1]), in both clouds' frames")
     init: list[list[float]] | None = Field(None, description="4x4 initial guess (source -> target); it competes "
                                            "as a hypothesis")
-    trust_radius: float | None = Field(None, gt=0, allow_inf_nan=False, description="with init: discard answers whose translation is "
-                                       "farther than this from init's (same units as the clouds)")
-    trust_angle: float = Field(180.0, gt=0, le=180, allow_inf_nan=False, description="with init: discard answers rotated more than this "
-                               "(deg) from init's rotation")
+    trust_radius: float | None = Field(None, gt=0, allow_inf_nan=False,
+                                       description="with init: discard answers whose translation is farther than "
+                                       "this from init's (same units as the clouds)")
+    trust_angle: float = Field(180.0, gt=0, le=180, allow_inf_nan=False,
+                               description="with init: discard answers rotated more than this (deg) from init's "
+                               "rotation")
     intrinsics: IntrinsicsModel | None = Field(None, description="mode=image_to_cloud (required): the image's "
                                                "{fx, fy, cx, cy} in pixels (a JSON object in a form field)")
     depth_scale: float | None = Field(None, gt=0, le=1e6, allow_inf_nan=False, description="mode=image_to_cloud: "
