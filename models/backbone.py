@@ -48,10 +48,11 @@ class Backbone(nn.Module):
     """(src patch, point feats, xyz, normals, ref ...) -> src_feats (N, d), ref_feats (M, d)."""
 
     def __init__(self, patch_dim: int, point_dim: int, hidden: int, dim: int, num_heads: int,
-                 blocks: tuple[str, ...], rel_dim: int, rel_freqs: int, rel_sigma: float) -> None:
+                 blocks: tuple[str, ...], rel_dim: int, rel_freqs: int, rel_sigma: float,
+                 rel_signed: bool = False) -> None:
         super().__init__()
         self.encoder = PatchEncoder(patch_dim, point_dim, hidden, dim)
-        self.geo = GeometricEmbedding(rel_dim, rel_freqs, rel_sigma)
+        self.geo = GeometricEmbedding(rel_dim, rel_freqs, rel_sigma, rel_signed)
         self.blocks = tuple(blocks)
         self.layers = nn.ModuleList([AttentionLayer(dim, num_heads, rel_dim if b == "self" else 0) for b in blocks])
 

@@ -24,6 +24,8 @@ class PreprocessConfig:
     patch_k: int = 32                  # neighbours per superpoint fed to the local encoder
     patch_radius: float = 0.3          # m, distance normaliser for patch features
     match_radius: float = 0.075        # m, GT superpoint match radius (paper: 0.06 m at a 0.1 m grid)
+    features: str = "ppf"              # patch feature set (service.pipeline.preprocess.FEATURE_SETS): "ppf" is
+                                       # mirror-invariant, "oriented" is not (centroid-oriented normals + LRF)
 
 
 @dataclass(frozen=True)
@@ -37,6 +39,8 @@ class BackboneConfig:
     rel_dim: int = 16                  # pairwise geometric embedding (point-pair feature) width
     rel_freqs: int = 6                 # distance sinusoids
     rel_sigma: float = 0.2             # m, distance scale of the sinusoids
+    rel_signed: bool = False           # signed cosines + the triple product (n_i x n_j) . d_ij in the pairwise
+                                       # embedding (needs oriented normals: preprocess.features "oriented")
 
 
 @dataclass(frozen=True)
@@ -145,6 +149,19 @@ def _jsonable(x: Any) -> Any:
     if isinstance(x, (list, tuple)):
         return [_jsonable(v) for v in x]
     return x
+
+
+def with_features(cfg: Any, features: str) -> Any:
+    """A DiffRegConfig / I2CConfig with another patch feature set: sets ``preprocess.features``, the backbone's
+    ``patch_feat_dim`` and (for "oriented") its signed pairwise embedding, so the three always agree."""
+    from service.pipeline.preprocess import FEATURE_SETS
+    if features not in FEATURE_SETS:
+        raise ValueError(f"unknown feature set {features!r}: one of {sorted(FEATURE_SETS)}")
+    pre = dataclasses.replace(cfg.preprocess, features=features)
+    name = "point" if hasattr(cfg, "point") else "backbone"
+    bb = dataclasses.replace(getattr(cfg, name), patch_feat_dim=FEATURE_SETS[features],
+                             rel_signed=features == "oriented")
+    return dataclasses.replace(cfg, preprocess=pre, **{name: bb})
 
 
 def tiny_config() -> DiffRegConfig:

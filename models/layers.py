@@ -56,23 +56,32 @@ class GeometricEmbedding(nn.Module):
     pos (N, 3), normals (N, 3) -> (N, N, dim).
 
     Sinusoids of the distance |p_j - p_i| / sigma, plus |n_i . d_ij|, |n_j . d_ij|, |n_i . n_j| with d_ij the unit
-    offset, then a 2-layer MLP. GeoTransformer embeds distances and triplet angles; we use the superpoint normals'
+    offset, then a 2-layer MLP. ``signed`` (oriented normals): the cosines keep their sign and the triple product
+    n_i . (n_j x d_ij) is added, so the embedding tells a configuration from its mirror image. GeoTransformer embeds distances and triplet angles; we use the superpoint normals'
     angles instead, which are cheaper and need no neighbour search.
     """
 
-    def __init__(self, dim: int, num_freqs: int = 8, sigma: float = 0.2) -> None:
+    def __init__(self, dim: int, num_freqs: int = 8, sigma: float = 0.2, signed: bool = False) -> None:
         super().__init__()
         self.register_buffer("freqs", torch.exp(torch.arange(num_freqs, dtype=torch.float32) * (-math.log(100.0) / num_freqs)))
-        self.sigma = sigma
-        self.mlp = nn.Sequential(nn.Linear(2 * num_freqs + 3, dim), nn.ReLU(), nn.Linear(dim, dim))
+        self.sigma, self.signed = sigma, signed
+        self.mlp = nn.Sequential(nn.Linear(2 * num_freqs + 3 + int(signed), dim), nn.ReLU(), nn.Linear(dim, dim))
 
     def forward(self, pos: torch.Tensor, normals: torch.Tensor) -> torch.Tensor:
         off = pos[None, :, :] - pos[:, None, :]                             # (N, N, 3) p_j - p_i
         dist = (off * off).sum(-1).clamp_min(1e-12).sqrt()                 # (N, N)
         d_hat = off / (dist[..., None] + 1e-6)
-        a_i = (d_hat * normals[:, None, :]).sum(-1).abs()
-        a_j = (d_hat * normals[None, :, :]).sum(-1).abs()
-        a_n = (normals @ normals.transpose(0, 1)).abs()
+        a_i = (d_hat * normals[:, None, :]).sum(-1)
+        a_j = (d_hat * normals[None, :, :]).sum(-1)
+        a_n = normals @ normals.transpose(0, 1)
         ang = (dist / self.sigma)[..., None] * self.freqs                   # (N, N, F)
-        x = torch.cat([torch.sin(ang), torch.cos(ang), a_i[..., None], a_j[..., None], a_n[..., None]], dim=-1)
-        return self.mlp(x)
+        parts = [torch.sin(ang), torch.cos(ang)]
+        if self.signed:
+            # oriented normals: signed cosines and det[n_i, n_j, d_ij], which flips under a reflection
+            n_j = normals[None, :, :].expand_as(d_hat)
+            cross = n_j[..., [1, 2, 0]] * d_hat[..., [2, 0, 1]] - n_j[..., [2, 0, 1]] * d_hat[..., [1, 2, 0]]
+            triple = (normals[:, None, :] * cross).sum(-1)                 # n_i . (n_j x d_ij)
+            parts += [a_i[..., None], a_j[..., None], a_n[..., None], triple[..., None]]
+        else:
+            parts += [a_i.abs()[..., None], a_j.abs()[..., None], a_n.abs()[..., None]]
+        return self.mlp(torch.cat(parts, dim=-1))

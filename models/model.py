@@ -37,7 +37,7 @@ class DiffReg(nn.Module):
         if d.feat_dim != b.feat_dim or d.feat_dim % 6 or d.feat_dim % d.num_heads:
             raise ValueError("feat_dim must match across backbone/denoiser and be divisible by 6 and heads")
         self.backbone = Backbone(b.patch_feat_dim, b.point_feat_dim, b.hidden_dim, b.feat_dim, b.num_heads,
-                                 b.blocks, b.rel_dim, b.rel_freqs, b.rel_sigma)
+                                 b.blocks, b.rel_dim, b.rel_freqs, b.rel_sigma, b.rel_signed)
         self.denoiser = DenoiserStep(d.feat_dim, d.num_heads, d.blocks, d.rope_voxel, d.time_embed_dim,
                                      m.sinkhorn_iterations, m.init_bin_score, m.power_iterations, m.noise)
         self.single_pass = SinglePassHead(b.feat_dim, m.sinkhorn_iterations, m.init_bin_score)

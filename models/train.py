@@ -218,6 +218,20 @@ def warmup_cosine_lr(step: int, lr: float, warmup: int, total: int) -> float:
     return lr * 0.5 * (1 + math.cos(math.pi * (step - warmup) / max(1, total - warmup))) + 1e-5
 
 
+def warm_start(model: nn.Module, state: dict[str, torch.Tensor]) -> list[str]:
+    """--init: copy every tensor of ``state`` whose name and shape match ``model``; returns the names left at
+    their initialisation. Only the input layers differ between feature sets (the encoder's first Linear and the
+    pairwise embedding's), so a "ppf" checkpoint warm-starts an "oriented" model everywhere else. Any other
+    difference (a missing or extra tensor) is an error, as with load_state_dict."""
+    own = model.state_dict()
+    if set(own) != set(state):
+        raise ValueError(f"--init checkpoint does not fit this model: missing {sorted(set(own) - set(state))}, "
+                         f"unexpected {sorted(set(state) - set(own))}")
+    skipped = [k for k in own if own[k].shape != state[k].shape]
+    model.load_state_dict({k: (own[k] if k in skipped else v) for k, v in state.items()})
+    return skipped
+
+
 def load_model(checkpoint: Path, config_cls: Any = DiffRegConfig, model_cls: Any = DiffReg) -> tuple[Any, Any]:
     """Checkpoint -> (model in eval mode, config); other variants pass their config and model classes."""
     ck = torch.load(checkpoint, map_location="cpu", weights_only=False)
@@ -255,6 +269,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--overwrite", action="store_true", help="replace an existing final checkpoint in --out")
     ap.add_argument("--tiny", action="store_true", help="tiny config (smoke tests)")
     ap.add_argument("--version", default=None, help="model version written to the checkpoint (default: the config's)")
+    ap.add_argument("--features", choices=("ppf", "oriented"), default=None,
+                    help="patch feature set (service.pipeline.preprocess; default: the config's, \"ppf\" for every "
+                         "committed model); a set other than ppf caches its data under <cache>/<name>-<set>")
     args = ap.parse_args(argv)
 
     world = int(os.environ.get("WORLD_SIZE", "1"))
@@ -274,6 +291,10 @@ def main(argv: list[str] | None = None) -> None:
         cfg = nonrigid_config() if args.variant == "nonrigid" else DiffRegConfig()
     if args.version:
         cfg = dataclasses.replace(cfg, version=args.version)
+    if args.features:
+        from models.config import with_features
+        cfg = with_features(cfg, args.features)
+    sfx = "" if cfg.preprocess.features == "ppf" else f"-{cfg.preprocess.features}"   # cache folder per feature set
     run_dir = ROOT / "runs" / (args.name or args.variant)
     final = final_checkpoint(args.out, cfg, args.overwrite)
 
@@ -283,27 +304,28 @@ def main(argv: list[str] | None = None) -> None:
     val_pairs: list[TrainPair] = []
     if cfg.variant == "nonrigid":
         from models.data.deform_dataset import DeformPairSampler, build_deform_cache
-        dtrain = build_deform_cache(train_seeds, cfg.preprocess, args.cache / "deform-train", workers=2,
+        train_dir, val_dir = args.cache / ("deform-train" + sfx), args.cache / ("deform-val" + sfx)
+        dtrain = build_deform_cache(train_seeds, cfg.preprocess, train_dir, workers=2,
                                     desc="training sequences") if rank == 0 else []
-        dval = build_deform_cache(VAL_SEEDS, cfg.preprocess, args.cache / "deform-val", workers=2,
+        dval = build_deform_cache(VAL_SEEDS, cfg.preprocess, val_dir, workers=2,
                                   desc="validation sequences") if rank == 0 else []
         if world > 1:
             dist.barrier()
-        train = DeformPairSampler(dtrain or build_deform_cache(train_seeds, cfg.preprocess, args.cache / "deform-train"),
+        train = DeformPairSampler(dtrain or build_deform_cache(train_seeds, cfg.preprocess, train_dir),
                                   cfg.preprocess.match_radius)
         if rank == 0:
             val = DeformPairSampler(dval, cfg.preprocess.match_radius)
             val_pairs = val.fixed_pairs(12, 0.15, 0.45) + val.fixed_pairs(12, 0.45, 1.01)
     else:
         if rank == 0:
-            build_cache(train_seeds, cfg.preprocess, args.cache / "train", workers=2, desc="training scenes")
-            build_cache(VAL_SEEDS, cfg.preprocess, args.cache / "val", workers=2, desc="validation scenes")
+            build_cache(train_seeds, cfg.preprocess, args.cache / ("train" + sfx), workers=2, desc="training scenes")
+            build_cache(VAL_SEEDS, cfg.preprocess, args.cache / ("val" + sfx), workers=2, desc="validation scenes")
         if world > 1:
             dist.barrier()
-        train = PairSampler([args.cache / "train" / f"scene_{s}.npz" for s in train_seeds], cfg.preprocess.match_radius,
+        train = PairSampler([args.cache / ("train" + sfx) / f"scene_{s}.npz" for s in train_seeds], cfg.preprocess.match_radius,
                             bin_weights=tuple(args.bin_weights) if args.bin_weights else None)
         if rank == 0:
-            val = PairSampler([args.cache / "val" / f"scene_{s}.npz" for s in VAL_SEEDS], cfg.preprocess.match_radius)
+            val = PairSampler([args.cache / ("val" + sfx) / f"scene_{s}.npz" for s in VAL_SEEDS], cfg.preprocess.match_radius)
             val_pairs = val.fixed_pairs(12, 0.1, 0.3) + val.fixed_pairs(12, 0.3, 1.01)
 
     torch.manual_seed(0)
@@ -312,7 +334,9 @@ def main(argv: list[str] | None = None) -> None:
     start = 0
     last = run_dir / "last.pt"
     if args.init is not None and not (args.resume and last.exists()):
-        model.load_state_dict(torch.load(args.init, map_location="cpu", weights_only=False)["model"])
+        skipped = warm_start(model, torch.load(args.init, map_location="cpu", weights_only=False)["model"])
+        if skipped and rank == 0:
+            print(f"init: {args.init.name}, left at initialisation (shapes differ): {', '.join(skipped)}")
     if args.resume and last.exists():
         ck = torch.load(last, map_location="cpu", weights_only=False)
         model.load_state_dict(ck["model"])

@@ -10,6 +10,16 @@ model cannot learn SO(3) invariance from augmentation in a 90-minute budget, so 
 quantities that do not change under rotation (distances, |cos| of angles between PCA normals and offsets,
 eigenvalue ratios), in the spirit of PPFNet / RIGA. PCA normals have an arbitrary sign, so every feature is
 also invariant to flipping either normal.
+
+Two feature sets, picked by ``preprocess.features`` in the manifest (absent: "ppf", every model before it):
+
+* "ppf": the above. Distances and |cos| are also invariant to *reflections*, so a backbone fed only these
+  cannot tell a shape from its mirror image: a left arm from a right arm of a body, a room from its mirror.
+* "oriented": normals oriented towards the cloud's centroid (a rotation-equivariant rule, so the sign is no
+  longer arbitrary) and each patch described in a right-handed local reference frame (the oriented normal,
+  the patch's principal axis signed by its skewness, their cross product; SHOT / TOLDI style): the local
+  coordinates of each neighbour, signed cosines and the triple product (n_c x d) . n_p. Still invariant to
+  rotations, no longer to reflections (``tests/service/test_preprocess.py`` checks both).
 """
 from __future__ import annotations
 
@@ -26,6 +36,7 @@ I64 = NDArray[np.int64]
 
 PATCH_FEAT_DIM = 7
 POINT_FEAT_DIM = 4
+FEATURE_SETS = {"ppf": PATCH_FEAT_DIM, "oriented": 9}   # feature set -> per-neighbour patch feature width
 
 
 def voxel_downsample(points: NDArray[np.floating], voxel: float) -> NDArray[np.floating]:
@@ -74,12 +85,26 @@ def knn_indices(query: NDArray[np.floating], support: NDArray[np.floating], k: i
     return idx
 
 
-def pca_frames(neigh: F64) -> tuple[F64, F64]:
-    """Eigen-decomposition of neighbourhood covariances: (m, k, 3) -> normals (m, 3), eigenvalues ascending (m, 3)."""
+def pca_axes(neigh: F64) -> tuple[F64, F64]:
+    """Eigen-decomposition of neighbourhood covariances: (m, k, 3) -> eigenvectors (m, 3, 3) as columns and
+    eigenvalues (m, 3), both ascending."""
     c = neigh - neigh.mean(axis=1, keepdims=True)                          # (m, k, 3)
     cov = np.einsum("mki,mkj->mij", c, c) / neigh.shape[1]                 # (m, 3, 3)
     evals, evecs = np.linalg.eigh(cov)                                     # ascending
-    return evecs[:, :, 0], np.clip(evals, 0.0, None)
+    return evecs, np.clip(evals, 0.0, None)
+
+
+def pca_frames(neigh: F64) -> tuple[F64, F64]:
+    """(m, k, 3) -> normals (m, 3) (smallest axis, sign arbitrary), eigenvalues ascending (m, 3)."""
+    evecs, evals = pca_axes(neigh)
+    return evecs[:, :, 0], evals
+
+
+def orient_towards(normals: F64, points: F64, centre: F64) -> F64:
+    """Flip each normal (m, 3) to point towards ``centre`` (3,) from its point (m, 3); exactly perpendicular
+    ones keep their sign."""
+    s = np.einsum("md,md->m", normals, centre[None, :] - points)
+    return normals * np.where(s < 0, -1.0, 1.0)[:, None]
 
 
 def eigen_features(evals: F64) -> F64:
@@ -97,7 +122,7 @@ class CloudInputs:
     points_c: F32        # (N, 3) superpoints
     patch_feats: F32     # (N, k, PATCH_FEAT_DIM)
     point_feats: F32     # (N, POINT_FEAT_DIM)
-    normals_c: F32       # (N, 3) PCA normal of each superpoint's patch (sign arbitrary)
+    normals_c: F32       # (N, 3) PCA normal of each superpoint's patch ("ppf": sign arbitrary; "oriented": to the centroid)
     points_f_index: I64 | None = None  # (n_f,) an input point inside each fine voxel (for reporting indices)
 
 
@@ -126,6 +151,38 @@ def patch_features(points_c: F64, feat_points: F64, feat_normals: F64, feat_eig:
     return patch.astype(np.float32), point.astype(np.float32), n_c.astype(np.float32)
 
 
+def oriented_patch_features(points_c: F64, feat_points: F64, feat_normals: F64, feat_eig: F64,
+                            patch_idx: I64, radius: float, centre: F64) -> tuple[F32, F32, F32]:
+    """Feature set "oriented" (module docstring): ``feat_normals`` already oriented towards ``centre`` (3,).
+
+    -> patch (N, k, 9) = [|d| / r, local x, y, z / r, n_c . d^, n_p . d^, n_c . n_p, (n_c x d^) . n_p,
+    planarity], point (N, 4) as "ppf", and the oriented superpoint normals n_c (N, 3). The local frame: z = n_c
+    (the patch's PCA normal towards ``centre``), x = its largest axis with the sign of its third moment (the
+    patch's skew; on symmetric patches the sign is a coin flip, which training sees too), y = z x x.
+    """
+    neigh = feat_points[patch_idx]                                         # (N, k, 3)
+    evecs, ev_c = pca_axes(neigh)
+    z = orient_towards(evecs[:, :, 0], points_c, centre)                   # (N, 3)
+    x = evecs[:, :, 2]
+    skew = (np.einsum("nkd,nd->nk", neigh - neigh.mean(axis=1, keepdims=True), x) ** 3).sum(axis=1)
+    x = x * np.where(skew < 0, -1.0, 1.0)[:, None]
+    y = np.cross(z, x)
+    d = neigh - points_c[:, None, :]                                       # (N, k, 3)
+    dist = np.linalg.norm(d, axis=2)                                       # (N, k)
+    d_hat = d / (dist[..., None] + 1e-9)
+    n_p = feat_normals[patch_idx]                                          # (N, k, 3)
+    local = [np.einsum("nd,nkd->nk", a, d) / radius for a in (x, y, z)]
+    c1 = np.einsum("nd,nkd->nk", z, d_hat)
+    c2 = np.einsum("nkd,nkd->nk", n_p, d_hat)
+    c3 = np.einsum("nd,nkd->nk", z, n_p)
+    triple = np.einsum("nkd,nkd->nk", np.cross(np.broadcast_to(z[:, None, :], d_hat.shape), d_hat), n_p)
+    planarity_p = feat_eig[patch_idx][..., 1]                              # (N, k)
+    patch = np.stack([dist / radius, *local, c1, c2, c3, triple, planarity_p], axis=2)   # (N, k, 9)
+    spread = np.sqrt(ev_c.sum(axis=1)) / radius
+    point = np.concatenate([eigen_features(ev_c), spread[:, None]], axis=1)  # (N, 4)
+    return patch.astype(np.float32), point.astype(np.float32), z.astype(np.float32)
+
+
 def prepare_cloud(points: NDArray[np.floating], cfg: Mapping[str, Any]) -> CloudInputs:
     """Raw (n, 3) points in metres (already re-centred) -> CloudInputs, using ``config["preprocess"]`` values."""
     p = np.asarray(points, dtype=np.float64)
@@ -139,7 +196,15 @@ def prepare_cloud(points: NDArray[np.floating], cfg: Mapping[str, Any]) -> Cloud
     keep = farthest_point_sample(coarse.astype(np.float32), int(cfg["max_superpoints"]))
     points_c = coarse[np.sort(keep)]                                        # (N, 3)
     pidx = knn_indices(points_c, feat, int(cfg["patch_k"]))                # (N, k)
-    patch, point, n_c = patch_features(points_c, feat, normals, eig, pidx, float(cfg["patch_radius"]))
+    features = str(cfg.get("features", "ppf"))
+    if features == "oriented":
+        centre = feat.mean(axis=0)
+        patch, point, n_c = oriented_patch_features(points_c, feat, orient_towards(normals, feat, centre), eig,
+                                                    pidx, float(cfg["patch_radius"]), centre)
+    elif features == "ppf":
+        patch, point, n_c = patch_features(points_c, feat, normals, eig, pidx, float(cfg["patch_radius"]))
+    else:
+        raise ValueError(f"unknown preprocess.features {features!r}: one of {sorted(FEATURE_SETS)}")
     return CloudInputs(points_f.astype(np.float32), points_c.astype(np.float32), patch, point, n_c, f_index)
 
 

@@ -72,3 +72,37 @@ def test_nonrigid_loop_torch_vs_service(tiny_nr):
                  cfg.matching.noise_scale, noise="deformable")
     diff = np.abs(res.x0_pred - x0.numpy()).max()
     assert diff < 1e-4, f"final x0_pred differs by {diff:.3g}"
+
+
+def test_oriented_feature_model_exports_and_matches_torch(tmp_path):
+    """preprocess.features "oriented" (9 patch features, signed pairwise embedding): the manifest carries the set,
+    the service's preprocessing follows it, and the backbone graph matches torch on a real prepared pair."""
+    import json
+
+    from models.config import with_features
+    from models.data.deforming import TEST_SEEDS, pairs_in_range
+    from models.data.dataset import TrainPair
+    from models.train import backbone_args, pair_tensors
+    from service.pipeline import backbone_feed
+    from service.pipeline.nonrigid import NonRigidPipeline
+    from service.pipeline.preprocess import prepare_cloud
+
+    torch.manual_seed(6)
+    nr = nonrigid_config()
+    cfg = with_features(dataclasses.replace(tiny_config(), variant="nonrigid", preprocess=nr.preprocess,
+                                            matching=nr.matching), "oriented")
+    assert cfg.backbone.patch_feat_dim == 9 and cfg.backbone.rel_signed
+    model = DiffReg(cfg).eval()
+    out = tmp_path / "art"
+    export(model, cfg, out, "test")
+    assert json.loads((out / "manifest.json").read_text())["config"]["preprocess"]["features"] == "oriented"
+    p = pairs_in_range(TEST_SEEDS[2], 0.3, 1.01, 1, np.random.default_rng(2))[0]
+    pipe = NonRigidPipeline.load(out, threads=1)
+    pre = pipe.config["preprocess"]
+    s, r = prepare_cloud(p.src - p.src.mean(0), pre), prepare_cloud(p.ref - p.ref.mean(0), pre)
+    assert s.patch_feats.shape[2] == 9
+    with torch.no_grad():
+        want = model.backbone(*backbone_args(pair_tensors(TrainPair(s, r, np.eye(4), np.zeros((0, 2), np.int64), 1.0))))
+    got = pipe.backbone.run(**backbone_feed(s, r))
+    for w, g in zip(want, (got["src_feats"], got["ref_feats"])):
+        np.testing.assert_allclose(g, w.numpy(), rtol=1e-4, atol=1e-4)

@@ -103,3 +103,49 @@ def test_mutual_nn_matches_exact():
     b = np.array([[0.01, 0, 0], [1.02, 0, 0], [0.02, 0, 0]])
     m = mutual_nn_matches(a, b, 0.05)
     np.testing.assert_array_equal(m, [[0, 0], [1, 1]])
+
+
+def _oriented(p: np.ndarray, centre: np.ndarray | None = None) -> np.ndarray:
+    from service.pipeline.preprocess import eigen_features, oriented_patch_features, orient_towards, pca_frames
+    nidx = knn_indices(p, p, 16)
+    n, e = pca_frames(p[nidx])
+    c = p.mean(0) if centre is None else centre
+    return oriented_patch_features(p[:60], p, orient_towards(n, p, c), eigen_features(e), knn_indices(p[:60], p, 32),
+                                   0.3, c)[0]
+
+
+def test_oriented_features_are_rotation_invariant_but_see_a_mirror(rng):
+    pts = scene(rng)[:1500]
+    pts = pts - pts.mean(0)
+    a = _oriented(pts)
+    assert a.shape == (60, 32, 9) and np.isfinite(a).all()
+    t = random_rigid(rng)
+    np.testing.assert_allclose(_oriented(pts @ t[:3, :3].T), a, atol=2e-4)
+    # a reflection flips the local y coordinate and the triple product, and nothing else
+    b = _oriented(pts * [-1.0, 1.0, 1.0])
+    np.testing.assert_allclose(np.delete(b, [2, 7], axis=2), np.delete(a, [2, 7], axis=2), atol=2e-4)
+    np.testing.assert_allclose(b[..., [2, 7]], -a[..., [2, 7]], atol=2e-4)
+    assert np.abs(a[..., [2, 7]]).mean() > 0.01          # ... which are not all zero, so the mirror is seen
+
+
+def test_oriented_normals_point_at_the_centroid(rng):
+    from service.pipeline.preprocess import orient_towards
+    n = rng.normal(size=(50, 3))
+    p = rng.normal(size=(50, 3))
+    o = orient_towards(n, p, np.zeros(3))
+    assert (np.einsum("md,md->m", o, -p) >= 0).all()
+    np.testing.assert_allclose(np.abs(o), np.abs(n))
+
+
+def test_prepare_cloud_feature_sets(rng):
+    import pytest
+    pts = scene(rng)
+    ppf = prepare_cloud(pts, PRE)
+    assert prepare_cloud(pts, {**PRE, "features": "ppf"}).patch_feats.tobytes() == ppf.patch_feats.tobytes()
+    o = prepare_cloud(pts, {**PRE, "features": "oriented"})
+    np.testing.assert_array_equal(o.points_c, ppf.points_c)
+    assert o.patch_feats.shape == (len(o.points_c), PRE["patch_k"], 9) and np.isfinite(o.patch_feats).all()
+    # the superpoint normals are the same axes, now oriented towards the centroid
+    np.testing.assert_allclose(np.abs((o.normals_c * ppf.normals_c).sum(1)), 1.0, atol=1e-5)
+    with pytest.raises(ValueError, match="unknown preprocess.features"):
+        prepare_cloud(pts, {**PRE, "features": "shot"})
