@@ -1,0 +1,98 @@
+"""Patch feature sets side by side: training curves and matching quality of models that differ in
+``preprocess.features`` ("ppf", mirror-invariant; "oriented", not), from files other commands wrote.
+
+    python bench/feature_sets.py      # the committed A/B -> bench/results/feature_sets.json and .png
+
+Each ``--arm NAME TRAIN_LOG TUNING_JSON`` is one model: its training log (``runs/<name>/log.jsonl`` of
+``models.train``) and the ``bench/nonrigid_tuning.py`` result of its export; the row kept is the served
+post-processing (consistency filter + anchor refinement at threshold 0.05). This script measures nothing
+itself: it lines the arms up, so a difference in the table is one the two source commands measured.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from bench.common import pyplot, write_results  # noqa: E402
+
+RES = ROOT / "bench" / "results"
+DEFAULT_ARMS = [
+    ("ppf, from scratch", RES / "feature-ab-ppf.train-log.jsonl", RES / "nonrigid-tuning-ab-ppf-60.json"),
+    ("oriented, from scratch", RES / "feature-ab-oriented.train-log.jsonl", RES / "nonrigid-tuning-ab-oriented-60.json"),
+]
+SPLITS = ("4dmatch", "4dlomatch")
+
+
+def served_row(tuning: dict[str, Any]) -> dict[str, Any]:
+    """The tuning row of the served post-processing (consistency + refinement) at the lowest threshold."""
+    rows = [r for r in tuning["rows"] if r.get("consistency") and r.get("refine")]
+    if not rows:
+        raise SystemExit("tuning file has no consistency + refine row")
+    return min(rows, key=lambda r: r["match_threshold"])
+
+
+def arm_summary(name: str, log: Path, tuning_file: Path) -> dict[str, Any]:
+    rows = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+    train = [r for r in rows if "lr" in r]
+    tuning = json.loads(tuning_file.read_text())
+    row = served_row(tuning)
+    return {
+        "arm": name, "train_log": str(log.relative_to(ROOT) if log.is_relative_to(ROOT) else log),
+        "tuning_file": str(tuning_file.relative_to(ROOT) if tuning_file.is_relative_to(ROOT) else tuning_file),
+        "model": tuning.get("model"), "tuning_command": tuning.get("command"),
+        "pairs_per_split": tuning.get("pairs_per_split"), "steps": max(r["step"] for r in train),
+        "curve": [{"step": r["step"], "l_nce": round(r["l_nce"], 4), "l_single": round(r["l_single"], 4)}
+                  for r in train],
+        "validation": [{"step": r["step"], **r["val"]} for r in rows if "val" in r],
+        "served": {s: {k: row[s][k] for k in ("ir", "nfmr", "acc_s", "acc_r", "num_correspondences")} for s in SPLITS},
+    }
+
+
+def plot(results: dict[str, Any], png: Path) -> None:
+    plt = pyplot()
+    if plt is None:
+        return
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
+    for arm in results["arms"]:
+        a.plot([c["step"] for c in arm["curve"]], [c["l_nce"] for c in arm["curve"]], label=arm["arm"])
+    a.set_xlabel("training step")
+    a.set_ylabel("descriptor cross-entropy l_nce (EMA)")
+    a.legend()
+    labels = [f"{s} {m}" for s in SPLITS for m in ("IR", "NFMR")]
+    w = 0.8 / max(1, len(results["arms"]))
+    for i, arm in enumerate(results["arms"]):
+        vals = [100 * arm["served"][s][m] for s in SPLITS for m in ("ir", "nfmr")]
+        b.bar([x + i * w for x in range(len(labels))], vals, w, label=arm["arm"])
+    b.set_xticks([x + w * (len(results["arms"]) - 1) / 2 for x in range(len(labels))], labels, fontsize=8)
+    b.set_ylabel("% (served post-processing)")
+    b.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(png, dpi=90)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--arm", nargs=3, action="append", metavar=("NAME", "TRAIN_LOG", "TUNING_JSON"),
+                    help="one model (repeat); default: the committed ppf / oriented A/B")
+    ap.add_argument("--out", type=Path, default=RES / "feature_sets.json")
+    args = ap.parse_args(argv)
+    arms = [(n, Path(l).resolve(), Path(t).resolve()) for n, l, t in args.arm] if args.arm else DEFAULT_ARMS
+    results = {"meta": {"command": "python bench/feature_sets.py " + " ".join(sys.argv[1:] if argv is None else argv),
+                        "row": "served post-processing: consistency filter + anchor refinement, threshold 0.05"},
+               "arms": [arm_summary(*a) for a in arms]}
+    for arm in results["arms"]:
+        s = arm["served"]
+        print(f"{arm['arm']:>32}: {arm['steps']} steps, 4DMatch-like IR {s['4dmatch']['ir']:.1%} NFMR "
+              f"{s['4dmatch']['nfmr']:.1%}, 4DLoMatch-like IR {s['4dlomatch']['ir']:.1%} NFMR {s['4dlomatch']['nfmr']:.1%}")
+    write_results(results, args.out, plot)
+
+
+if __name__ == "__main__":
+    main()
