@@ -22,9 +22,14 @@ sys.path.insert(0, str(ROOT))
 from bench.common import pyplot, write_results  # noqa: E402
 
 RES = ROOT / "bench" / "results"
+# (name, training log, tuning result, steps before the log's first: a continued run's log counts from 0 again)
 DEFAULT_ARMS = [
-    ("ppf, from scratch", RES / "feature-ab-ppf.train-log.jsonl", RES / "nonrigid-tuning-ab-ppf-60.json"),
-    ("oriented, from scratch", RES / "feature-ab-oriented.train-log.jsonl", RES / "nonrigid-tuning-ab-oriented-60.json"),
+    ("ppf, from scratch", RES / "feature-ab-ppf.train-log.jsonl", RES / "nonrigid-tuning-ab-ppf-60.json", 0),
+    ("oriented, from scratch", RES / "feature-ab-oriented.train-log.jsonl", RES / "nonrigid-tuning-ab-oriented-60.json",
+     0),
+    ("oriented, continued", RES / "feature-or-cont.train-log.jsonl", RES / "nonrigid-tuning-or-cont-60.json", 3000),
+    ("oriented, from rigid 0.2.0 (non-rigid steps)", RES / "feature-or-rigidinit.train-log.jsonl",
+     RES / "nonrigid-tuning-or-rigidinit-60.json", 0),
 ]
 SPLITS = ("4dmatch", "4dlomatch")
 
@@ -37,7 +42,8 @@ def served_row(tuning: dict[str, Any]) -> dict[str, Any]:
     return min(rows, key=lambda r: r["match_threshold"])
 
 
-def arm_summary(name: str, log: Path, tuning_file: Path) -> dict[str, Any]:
+def arm_summary(name: str, log: Path, tuning_file: Path, prior_steps: int = 0) -> dict[str, Any]:
+    """One arm; ``steps`` and the curve's steps count ``prior_steps`` of an earlier run it continued."""
     rows = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
     train = [r for r in rows if "lr" in r]
     tuning = json.loads(tuning_file.read_text())
@@ -46,10 +52,11 @@ def arm_summary(name: str, log: Path, tuning_file: Path) -> dict[str, Any]:
         "arm": name, "train_log": str(log.relative_to(ROOT) if log.is_relative_to(ROOT) else log),
         "tuning_file": str(tuning_file.relative_to(ROOT) if tuning_file.is_relative_to(ROOT) else tuning_file),
         "model": tuning.get("model"), "tuning_command": tuning.get("command"),
-        "pairs_per_split": tuning.get("pairs_per_split"), "steps": max(r["step"] for r in train),
-        "curve": [{"step": r["step"], "l_nce": round(r["l_nce"], 4), "l_single": round(r["l_single"], 4)}
+        "pairs_per_split": tuning.get("pairs_per_split"), "steps": prior_steps + max(r["step"] for r in train),
+        "prior_steps": prior_steps,
+        "curve": [{"step": prior_steps + r["step"], "l_nce": round(r["l_nce"], 4), "l_single": round(r["l_single"], 4)}
                   for r in train],
-        "validation": [{"step": r["step"], **r["val"]} for r in rows if "val" in r],
+        "validation": [{"step": prior_steps + r["step"], **r["val"]} for r in rows if "val" in r],
         "served": {s: {k: row[s][k] for k in ("ir", "nfmr", "acc_s", "acc_r", "num_correspondences")} for s in SPLITS},
     }
 
@@ -79,17 +86,18 @@ def plot(results: dict[str, Any], png: Path) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--arm", nargs=3, action="append", metavar=("NAME", "TRAIN_LOG", "TUNING_JSON"),
-                    help="one model (repeat); default: the committed ppf / oriented A/B")
+    ap.add_argument("--arm", nargs=4, action="append", metavar=("NAME", "TRAIN_LOG", "TUNING_JSON", "PRIOR_STEPS"),
+                    help="one model (repeat); PRIOR_STEPS: steps of the run it continued (0: none); "
+                         "default: the committed arms")
     ap.add_argument("--out", type=Path, default=RES / "feature_sets.json")
     args = ap.parse_args(argv)
-    arms = [(n, Path(l).resolve(), Path(t).resolve()) for n, l, t in args.arm] if args.arm else DEFAULT_ARMS
+    arms = [(n, Path(lg).resolve(), Path(t).resolve(), int(p)) for n, lg, t, p in args.arm] if args.arm else DEFAULT_ARMS
     results = {"meta": {"command": "python bench/feature_sets.py " + " ".join(sys.argv[1:] if argv is None else argv),
                         "row": "served post-processing: consistency filter + anchor refinement, threshold 0.05"},
                "arms": [arm_summary(*a) for a in arms]}
     for arm in results["arms"]:
         s = arm["served"]
-        print(f"{arm['arm']:>32}: {arm['steps']} steps, 4DMatch-like IR {s['4dmatch']['ir']:.1%} NFMR "
+        print(f"{arm['arm']:>45}: {arm['steps']} steps, 4DMatch-like IR {s['4dmatch']['ir']:.1%} NFMR "
               f"{s['4dmatch']['nfmr']:.1%}, 4DLoMatch-like IR {s['4dlomatch']['ir']:.1%} NFMR {s['4dlomatch']['nfmr']:.1%}")
     write_results(results, args.out, plot)
 

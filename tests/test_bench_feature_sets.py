@@ -36,6 +36,8 @@ def test_arm_summary_reads_the_training_log_and_the_tuning_file(tmp_path: Path):
     assert s["steps"] == 100 and [c["l_nce"] for c in s["curve"]] == [5.0, 4.5]
     assert s["validation"] == [{"step": 100, "ir": 0.2, "median_correspondences": 3.0}]
     assert s["served"]["4dmatch"]["ir"] == pytest.approx(0.32)
+    later = arm_summary("b", log, tun, prior_steps=3000)          # a continued run: steps count the earlier run
+    assert later["steps"] == 3100 and [c["step"] for c in later["curve"]] == [3050, 3100]
 
 
 def test_committed_summary_matches_its_source_files():
@@ -43,5 +45,5 @@ def test_committed_summary_matches_its_source_files():
     assert [a["arm"] for a in committed["arms"]][:len(DEFAULT_ARMS)] == [a[0] for a in DEFAULT_ARMS]
     for arm in committed["arms"]:
         root = RES.parents[1]
-        again = arm_summary(arm["arm"], root / arm["train_log"], root / arm["tuning_file"])
+        again = arm_summary(arm["arm"], root / arm["train_log"], root / arm["tuning_file"], arm["prior_steps"])
         assert again["served"] == arm["served"] and again["curve"] == arm["curve"]
