@@ -58,3 +58,19 @@ def test_warm_start_across_feature_sets_copies_all_but_the_input_layers():
         tiny_config().backbone, blocks=("self",))))
     with pytest.raises(ValueError, match="does not fit"):
         warm_start(oriented, other.state_dict())
+
+
+def test_with_features_sets_the_preprocessing_and_the_point_encoder_of_every_config():
+    from models.config import I2CConfig, nonrigid_config, tiny_i2c_config, with_features
+    from models.i2c import DiffRegI2C
+
+    for cfg in (nonrigid_config(), tiny_i2c_config()):
+        o = with_features(cfg, "oriented")
+        enc = o.point if isinstance(o, I2CConfig) else o.backbone
+        assert o.preprocess.features == "oriented" and enc.patch_feat_dim == 9 and enc.rel_signed
+        back = with_features(o, "ppf")
+        assert back == cfg                                  # the default set is "ppf", unsigned, 7 features
+    model = DiffRegI2C(with_features(tiny_i2c_config(), "oriented"))
+    assert model.backbone.encoder.local[0].in_features == 9 and model.backbone.geo.signed
+    with pytest.raises(ValueError, match="unknown feature set"):
+        with_features(nonrigid_config(), "shot")
