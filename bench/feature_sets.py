@@ -30,6 +30,9 @@ DEFAULT_ARMS = [
     ("oriented, continued", RES / "feature-or-cont.train-log.jsonl", RES / "nonrigid-tuning-or-cont-60.json", 3000),
     ("oriented, from rigid 0.2.0 (non-rigid steps)", RES / "feature-or-rigidinit.train-log.jsonl",
      RES / "nonrigid-tuning-or-rigidinit-60.json", 0),
+    ("ppf, continued", RES / "feature-ppf-cont.train-log.jsonl", RES / "nonrigid-tuning-ppf-cont-60.json", 3000),
+    ("oriented, continued twice (candidate 0.3.0)", RES / "feature-or-cont2.train-log.jsonl",
+     RES / "nonrigid-tuning-or-cont2-60.json", 8000),
 ]
 SPLITS = ("4dmatch", "4dlomatch")
 
