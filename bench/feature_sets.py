@@ -33,6 +33,8 @@ DEFAULT_ARMS = [
     ("ppf, continued", RES / "feature-ppf-cont.train-log.jsonl", RES / "nonrigid-tuning-ppf-cont-60.json", 3000),
     ("oriented, continued twice (candidate 0.3.0)", RES / "feature-or-cont2.train-log.jsonl",
      RES / "nonrigid-tuning-or-cont2-60.json", 8000),
+    ("oriented, 3000 more at lr 4e-4 (not kept)", RES / "feature-or-cont3.train-log.jsonl",
+     RES / "nonrigid-tuning-or-cont3-60.json", 13000),
 ]
 SPLITS = ("4dmatch", "4dlomatch")
 
