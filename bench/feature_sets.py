@@ -47,6 +47,11 @@ def served_row(tuning: dict[str, Any]) -> dict[str, Any]:
     return min(rows, key=lambda r: r["match_threshold"])
 
 
+def _shown(path: Path) -> str:
+    """A path as the results file records it: relative to the repository when inside it."""
+    return str(path.relative_to(ROOT) if path.is_relative_to(ROOT) else path)
+
+
 def arm_summary(name: str, log: Path, tuning_file: Path, prior_steps: int = 0) -> dict[str, Any]:
     """One arm; ``steps`` and the curve's steps count ``prior_steps`` of an earlier run it continued."""
     rows = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
@@ -54,8 +59,7 @@ def arm_summary(name: str, log: Path, tuning_file: Path, prior_steps: int = 0) -
     tuning = json.loads(tuning_file.read_text())
     row = served_row(tuning)
     return {
-        "arm": name, "train_log": str(log.relative_to(ROOT) if log.is_relative_to(ROOT) else log),
-        "tuning_file": str(tuning_file.relative_to(ROOT) if tuning_file.is_relative_to(ROOT) else tuning_file),
+        "arm": name, "train_log": _shown(log), "tuning_file": _shown(tuning_file),
         "model": tuning.get("model"), "tuning_command": tuning.get("command"),
         "pairs_per_split": tuning.get("pairs_per_split"), "steps": prior_steps + max(r["step"] for r in train),
         "prior_steps": prior_steps,
@@ -103,7 +107,8 @@ def main(argv: list[str] | None = None) -> None:
     for arm in results["arms"]:
         s = arm["served"]
         print(f"{arm['arm']:>45}: {arm['steps']} steps, 4DMatch-like IR {s['4dmatch']['ir']:.1%} NFMR "
-              f"{s['4dmatch']['nfmr']:.1%}, 4DLoMatch-like IR {s['4dlomatch']['ir']:.1%} NFMR {s['4dlomatch']['nfmr']:.1%}")
+              f"{s['4dmatch']['nfmr']:.1%}, 4DLoMatch-like IR {s['4dlomatch']['ir']:.1%} NFMR "
+              f"{s['4dlomatch']['nfmr']:.1%}")
     write_results(results, args.out, plot)
 
 

@@ -180,7 +180,7 @@ class I2CBackbone(nn.Module):
         self.stride, self.rope_pixel, self.dim = float(im.stride), fu.rope_pixel, d
         self.image = ImageBackbone(tuple(im.channels), d, tuple(im.mean), tuple(im.std))
         self.encoder = PatchEncoder(p.patch_feat_dim, p.point_feat_dim, p.hidden_dim, d)   # rigid, warm-started
-        self.geo = GeometricEmbedding(p.rel_dim, p.rel_freqs, p.rel_sigma, p.rel_signed)          # rigid, warm-started
+        self.geo = GeometricEmbedding(p.rel_dim, p.rel_freqs, p.rel_sigma, p.rel_signed)  # rigid, warm-started
         self.blocks = tuple(fu.blocks)
         self.img_layers = nn.ModuleList([AttentionLayer(d, fu.num_heads) for _ in fu.blocks])
         self.cloud_layers = nn.ModuleList([AttentionLayer(d, fu.num_heads, p.rel_dim if b == "self" else 0)

@@ -56,9 +56,10 @@ class GeometricEmbedding(nn.Module):
     pos (N, 3), normals (N, 3) -> (N, N, dim).
 
     Sinusoids of the distance |p_j - p_i| / sigma, plus |n_i . d_ij|, |n_j . d_ij|, |n_i . n_j| with d_ij the unit
-    offset, then a 2-layer MLP. ``signed`` (oriented normals): the cosines keep their sign and the triple product
-    n_i . (n_j x d_ij) is added, so the embedding tells a configuration from its mirror image. GeoTransformer embeds distances and triplet angles; we use the superpoint normals'
-    angles instead, which are cheaper and need no neighbour search.
+    offset, then a 2-layer MLP. GeoTransformer embeds distances and triplet angles; we use the superpoint normals'
+    angles instead, which are cheaper and need no neighbour search. ``signed`` (oriented normals): the cosines
+    keep their sign and the triple product n_i . (n_j x d_ij) is added, so the embedding tells a configuration
+    from its mirror image.
     """
 
     def __init__(self, dim: int, num_freqs: int = 8, sigma: float = 0.2, signed: bool = False) -> None:

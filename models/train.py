@@ -294,7 +294,10 @@ def main(argv: list[str] | None = None) -> None:
     if args.features:
         from models.config import with_features
         cfg = with_features(cfg, args.features)
-    sfx = "" if cfg.preprocess.features == "ppf" else f"-{cfg.preprocess.features}"   # cache folder per feature set
+    def cache_dir(split: str) -> Path:
+        """<cache>/<split>, with "-<set>" appended for a feature set other than ppf (the files hold features)."""
+        return args.cache / (split if cfg.preprocess.features == "ppf" else f"{split}-{cfg.preprocess.features}")
+
     run_dir = ROOT / "runs" / (args.name or args.variant)
     final = final_checkpoint(args.out, cfg, args.overwrite)
 
@@ -304,7 +307,7 @@ def main(argv: list[str] | None = None) -> None:
     val_pairs: list[TrainPair] = []
     if cfg.variant == "nonrigid":
         from models.data.deform_dataset import DeformPairSampler, build_deform_cache
-        train_dir, val_dir = args.cache / ("deform-train" + sfx), args.cache / ("deform-val" + sfx)
+        train_dir, val_dir = cache_dir("deform-train"), cache_dir("deform-val")
         dtrain = build_deform_cache(train_seeds, cfg.preprocess, train_dir, workers=2,
                                     desc="training sequences") if rank == 0 else []
         dval = build_deform_cache(VAL_SEEDS, cfg.preprocess, val_dir, workers=2,
@@ -317,15 +320,16 @@ def main(argv: list[str] | None = None) -> None:
             val = DeformPairSampler(dval, cfg.preprocess.match_radius)
             val_pairs = val.fixed_pairs(12, 0.15, 0.45) + val.fixed_pairs(12, 0.45, 1.01)
     else:
+        train_dir, val_dir = cache_dir("train"), cache_dir("val")
         if rank == 0:
-            build_cache(train_seeds, cfg.preprocess, args.cache / ("train" + sfx), workers=2, desc="training scenes")
-            build_cache(VAL_SEEDS, cfg.preprocess, args.cache / ("val" + sfx), workers=2, desc="validation scenes")
+            build_cache(train_seeds, cfg.preprocess, train_dir, workers=2, desc="training scenes")
+            build_cache(VAL_SEEDS, cfg.preprocess, val_dir, workers=2, desc="validation scenes")
         if world > 1:
             dist.barrier()
-        train = PairSampler([args.cache / ("train" + sfx) / f"scene_{s}.npz" for s in train_seeds], cfg.preprocess.match_radius,
+        train = PairSampler([train_dir / f"scene_{s}.npz" for s in train_seeds], cfg.preprocess.match_radius,
                             bin_weights=tuple(args.bin_weights) if args.bin_weights else None)
         if rank == 0:
-            val = PairSampler([args.cache / ("val" + sfx) / f"scene_{s}.npz" for s in VAL_SEEDS], cfg.preprocess.match_radius)
+            val = PairSampler([val_dir / f"scene_{s}.npz" for s in VAL_SEEDS], cfg.preprocess.match_radius)
             val_pairs = val.fixed_pairs(12, 0.1, 0.3) + val.fixed_pairs(12, 0.3, 1.01)
 
     torch.manual_seed(0)

@@ -13,7 +13,8 @@ def _tuning(ir: float) -> dict:
     split = {"ir": ir, "nfmr": ir / 2, "acc_s": 0.1, "acc_r": 0.2, "num_correspondences": 10.0}
     rows = [{"consistency": c, "refine": r, "match_threshold": t, "4dmatch": dict(split, ir=ir + 0.01 * k),
              "4dlomatch": split}
-            for k, (c, r, t) in enumerate([(False, False, 0.05), (True, True, 0.1), (True, True, 0.05), (True, False, 0.05)])]
+            for k, (c, r, t) in enumerate([(False, False, 0.05), (True, True, 0.1), (True, True, 0.05),
+                                           (True, False, 0.05)])]
     return {"rows": rows, "model": "m 0", "command": "c", "pairs_per_split": 3}
 
 

@@ -122,7 +122,7 @@ class CloudInputs:
     points_c: F32        # (N, 3) superpoints
     patch_feats: F32     # (N, k, PATCH_FEAT_DIM)
     point_feats: F32     # (N, POINT_FEAT_DIM)
-    normals_c: F32       # (N, 3) PCA normal of each superpoint's patch ("ppf": sign arbitrary; "oriented": to the centroid)
+    normals_c: F32       # (N, 3) PCA normal of each superpoint's patch (sign: "ppf" any, "oriented" to the centre)
     points_f_index: I64 | None = None  # (n_f,) an input point inside each fine voxel (for reporting indices)
 
 
@@ -133,22 +133,37 @@ def patch_features(points_c: F64, feat_points: F64, feat_normals: F64, feat_eig:
     points_c (N, 3), feat_points/normals/eig (n, 3), patch_idx (N, k) -> patch (N, k, 7), point (N, 4),
     and the patch normals (N, 3) (rotation-covariant; the backbone only uses their |cos| with offsets).
     """
-    neigh = feat_points[patch_idx]                                         # (N, k, 3)
+    neigh, d, dist, d_hat, n_p = _neighbourhoods(points_c, feat_points, feat_normals, patch_idx)
     n_c, ev_c = pca_frames(neigh)                                          # (N, 3), (N, 3)
-    d = neigh - points_c[:, None, :]                                       # (N, k, 3)
-    dist = np.linalg.norm(d, axis=2)                                       # (N, k)
-    d_hat = d / (dist[..., None] + 1e-9)
-    n_p = feat_normals[patch_idx]                                          # (N, k, 3)
-    c1 = np.einsum("nd,nkd->nk", n_c, d_hat)
-    c2 = np.einsum("nkd,nkd->nk", n_p, d_hat)
-    c3 = np.einsum("nd,nkd->nk", n_c, n_p)
+    c1, c2, c3 = _cosines(n_c, d_hat, n_p)
     height = np.einsum("nd,nkd->nk", n_c, d)
     planarity_p = feat_eig[patch_idx][..., 1]                              # (N, k)
     patch = np.stack([dist / radius, np.abs(c1), np.abs(c2), np.abs(c3), c1 * c2 * c3,
                       np.abs(height) / radius, planarity_p], axis=2)       # (N, k, 7)
+    return patch.astype(np.float32), _point_features(ev_c, radius), n_c.astype(np.float32)
+
+
+def _neighbourhoods(points_c: F64, feat_points: F64, feat_normals: F64,
+                    patch_idx: I64) -> tuple[F64, F64, F64, F64, F64]:
+    """Both feature sets' patch geometry: neighbours (N, k, 3), offsets d from the superpoint (N, k, 3), |d|
+    (N, k), unit offsets (N, k, 3) and the neighbours' normals (N, k, 3)."""
+    neigh = feat_points[patch_idx]                                         # (N, k, 3)
+    d = neigh - points_c[:, None, :]                                       # (N, k, 3)
+    dist = np.linalg.norm(d, axis=2)                                       # (N, k)
+    d_hat = d / (dist[..., None] + 1e-9)
+    return neigh, d, dist, d_hat, feat_normals[patch_idx]
+
+
+def _cosines(n_c: F64, d_hat: F64, n_p: F64) -> tuple[F64, F64, F64]:
+    """n_c . d^, n_p . d^, n_c . n_p: (N, 3), (N, k, 3), (N, k, 3) -> three (N, k)."""
+    return (np.einsum("nd,nkd->nk", n_c, d_hat), np.einsum("nkd,nkd->nk", n_p, d_hat),
+            np.einsum("nd,nkd->nk", n_c, n_p))
+
+
+def _point_features(ev_c: F64, radius: float) -> F32:
+    """Per-superpoint features from its patch's eigenvalues (N, 3): linearity, planarity, scattering, spread."""
     spread = np.sqrt(ev_c.sum(axis=1)) / radius
-    point = np.concatenate([eigen_features(ev_c), spread[:, None]], axis=1)  # (N, 4)
-    return patch.astype(np.float32), point.astype(np.float32), n_c.astype(np.float32)
+    return np.concatenate([eigen_features(ev_c), spread[:, None]], axis=1).astype(np.float32)  # (N, 4)
 
 
 def oriented_patch_features(points_c: F64, feat_points: F64, feat_normals: F64, feat_eig: F64,
@@ -160,27 +175,19 @@ def oriented_patch_features(points_c: F64, feat_points: F64, feat_normals: F64, 
     (the patch's PCA normal towards ``centre``), x = its largest axis with the sign of its third moment (the
     patch's skew; on symmetric patches the sign is a coin flip, which training sees too), y = z x x.
     """
-    neigh = feat_points[patch_idx]                                         # (N, k, 3)
+    neigh, d, dist, d_hat, n_p = _neighbourhoods(points_c, feat_points, feat_normals, patch_idx)
     evecs, ev_c = pca_axes(neigh)
     z = orient_towards(evecs[:, :, 0], points_c, centre)                   # (N, 3)
     x = evecs[:, :, 2]
     skew = (np.einsum("nkd,nd->nk", neigh - neigh.mean(axis=1, keepdims=True), x) ** 3).sum(axis=1)
     x = x * np.where(skew < 0, -1.0, 1.0)[:, None]
     y = np.cross(z, x)
-    d = neigh - points_c[:, None, :]                                       # (N, k, 3)
-    dist = np.linalg.norm(d, axis=2)                                       # (N, k)
-    d_hat = d / (dist[..., None] + 1e-9)
-    n_p = feat_normals[patch_idx]                                          # (N, k, 3)
     local = [np.einsum("nd,nkd->nk", a, d) / radius for a in (x, y, z)]
-    c1 = np.einsum("nd,nkd->nk", z, d_hat)
-    c2 = np.einsum("nkd,nkd->nk", n_p, d_hat)
-    c3 = np.einsum("nd,nkd->nk", z, n_p)
+    c1, c2, c3 = _cosines(z, d_hat, n_p)
     triple = np.einsum("nkd,nkd->nk", np.cross(np.broadcast_to(z[:, None, :], d_hat.shape), d_hat), n_p)
     planarity_p = feat_eig[patch_idx][..., 1]                              # (N, k)
     patch = np.stack([dist / radius, *local, c1, c2, c3, triple, planarity_p], axis=2)   # (N, k, 9)
-    spread = np.sqrt(ev_c.sum(axis=1)) / radius
-    point = np.concatenate([eigen_features(ev_c), spread[:, None]], axis=1)  # (N, 4)
-    return patch.astype(np.float32), point.astype(np.float32), z.astype(np.float32)
+    return patch.astype(np.float32), _point_features(ev_c, radius), z.astype(np.float32)
 
 
 def prepare_cloud(points: NDArray[np.floating], cfg: Mapping[str, Any]) -> CloudInputs:
