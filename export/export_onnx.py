@@ -34,7 +34,7 @@ import torch  # noqa: E402
 
 from export.graphs import (BACKBONE_INPUTS, BACKBONE_OUTPUTS, DENOISER_INPUTS, DENOISER_OUTPUTS,  # noqa: E402
                            BackboneGraph, DenoiserGraph, example_inputs)
-from models.config import DiffRegConfig, nonrigid_config, tiny_config  # noqa: E402
+from models.config import DiffRegConfig, tiny_config, tiny_nonrigid_config  # noqa: E402
 from models.model import DiffReg  # noqa: E402
 from models.schedule import alpha_bar_schedule, inference_timesteps  # noqa: E402
 
@@ -223,12 +223,7 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
 
     def tiny() -> DiffRegConfig:
-        cfg = tiny_config()
-        if args.variant == "nonrigid":
-            nr = nonrigid_config().to_dict()
-            cfg = DiffRegConfig.from_dict({**cfg.to_dict(), "model_name": "diffreg-nonrigid-tiny", "variant": "nonrigid",
-                                           "preprocess": nr["preprocess"], "matching": nr["matching"], "pose": nr["pose"]})
-        return cfg
+        return tiny_nonrigid_config() if args.variant == "nonrigid" else tiny_config()
 
     from models.train import load_model
     run_cli(ap, args, tiny, DiffReg, load_model, export)

@@ -277,6 +277,13 @@ class I2CConfig(NestedConfig):
     pose: I2CPoseConfig = field(default_factory=I2CPoseConfig)
 
 
+def tiny_nonrigid_config() -> DiffRegConfig:
+    """The tiny config with the non-rigid lengths, noise and pose settings: golden artifacts and smoke runs."""
+    nr = nonrigid_config()
+    return dataclasses.replace(tiny_config(), model_name="diffreg-nonrigid-tiny", variant="nonrigid",
+                               preprocess=nr.preprocess, matching=nr.matching, pose=nr.pose)
+
+
 def i2c_config() -> I2CConfig:
     """The image-to-cloud model of issue #5 (trained from scratch; point encoder warm-started from pc2pc)."""
     return I2CConfig()

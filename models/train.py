@@ -281,12 +281,9 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(args.threads or max(1, (os.cpu_count() or 2) // world))
     # Sinkhorn plans of a trained model are full of tiny probabilities; denormal floats made steps 3x slower
     torch.set_flush_denormal(True)
-    from models.config import nonrigid_config, tiny_config
+    from models.config import nonrigid_config, tiny_config, tiny_nonrigid_config
     if args.tiny:
-        cfg = tiny_config()
-        if args.variant == "nonrigid":
-            cfg = dataclasses.replace(cfg, variant="nonrigid", preprocess=nonrigid_config().preprocess,
-                                      matching=nonrigid_config().matching)
+        cfg = tiny_nonrigid_config() if args.variant == "nonrigid" else tiny_config()
     else:
         cfg = nonrigid_config() if args.variant == "nonrigid" else DiffRegConfig()
     if args.version:

@@ -1,7 +1,6 @@
 """Tier 2, torch vs ORT for the non-rigid variant: Gaussian x_T, sigmoid before the warp's Sinkhorn, the loop."""
 from __future__ import annotations
 
-import dataclasses
 
 import numpy as np
 import pytest
@@ -9,7 +8,7 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from export.export_onnx import export  # noqa: E402
-from models.config import nonrigid_config, tiny_config  # noqa: E402
+from models.config import tiny_nonrigid_config  # noqa: E402
 from models.diffusion import ddim_step as torch_ddim_step  # noqa: E402
 from models.model import DiffReg  # noqa: E402
 from models.schedule import alpha_bar_schedule, inference_timesteps  # noqa: E402
@@ -18,8 +17,7 @@ from models.schedule import alpha_bar_schedule, inference_timesteps  # noqa: E40
 @pytest.fixture(scope="module")
 def tiny_nr(tmp_path_factory):
     torch.manual_seed(5)
-    nr = nonrigid_config()
-    cfg = dataclasses.replace(tiny_config(), variant="nonrigid", preprocess=nr.preprocess, matching=nr.matching)
+    cfg = tiny_nonrigid_config()
     model = DiffReg(cfg).eval()
     out = tmp_path_factory.mktemp("tiny-nr") / "art"
     export(model, cfg, out, "test")
@@ -88,9 +86,7 @@ def test_oriented_feature_model_exports_and_matches_torch(tmp_path):
     from service.pipeline.preprocess import prepare_cloud
 
     torch.manual_seed(6)
-    nr = nonrigid_config()
-    cfg = with_features(dataclasses.replace(tiny_config(), variant="nonrigid", preprocess=nr.preprocess,
-                                            matching=nr.matching), "oriented")
+    cfg = with_features(tiny_nonrigid_config(), "oriented")
     assert cfg.backbone.patch_feat_dim == 9 and cfg.backbone.rel_signed
     model = DiffReg(cfg).eval()
     out = tmp_path / "art"

@@ -34,6 +34,30 @@ def test_tiny_training_runs_and_resumes(tmp_path: Path) -> None:
         shutil.rmtree(run, ignore_errors=True)
 
 
+def test_tiny_nonrigid_oriented_training_has_its_own_name(tmp_path: Path) -> None:
+    """--tiny --variant nonrigid writes diffreg-nonrigid-tiny-*.pt (not the pc2pc name, so a tiny pc2pc checkpoint
+    in the same --out does not block it) with the non-rigid settings and the requested feature set."""
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "diffreg-pc2pc-tiny-0.0.0.pt").write_bytes(b"not this one")
+    name = f"smoke-nr-{tmp_path.name}"
+    cmd = [sys.executable, "-m", "models.train", "--tiny", "--variant", "nonrigid", "--features", "oriented",
+           "--name", name, "--scenes", "2", "--steps", "2", "--val-every", "1000", "--val-steps", "1",
+           "--threads", "1", "--cache", str(tmp_path / "cache"), "--out", str(out)]
+    try:
+        subprocess.run(cmd, cwd=ROOT, check=True, capture_output=True, timeout=900)
+        import torch
+        ck = torch.load(out / "diffreg-nonrigid-tiny-0.0.0.pt", weights_only=False)
+        c = ck["config"]
+        assert c["model_name"] == "diffreg-nonrigid-tiny" and c["variant"] == "nonrigid" and ck["step"] == 2
+        assert c["matching"]["noise"] == "deformable" and c["preprocess"]["features"] == "oriented"
+        assert c["backbone"]["patch_feat_dim"] == 9 and c["backbone"]["rel_signed"]
+        assert (tmp_path / "cache" / "deform-train-oriented").is_dir()
+    finally:
+        import shutil
+        shutil.rmtree(ROOT / "runs" / name, ignore_errors=True)
+
+
 @pytest.mark.slow
 def test_tiny_training_under_torchrun_ddp(tmp_path: Path) -> None:
     """torchrun with two gloo processes on CPU (slow: two interpreters with torch)."""
