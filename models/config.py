@@ -8,6 +8,7 @@ and into each ONNX graph's ``diffreg.config`` metadata; the service reads it bac
 from __future__ import annotations
 
 import dataclasses
+import json
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -149,6 +150,32 @@ def _jsonable(x: Any) -> Any:
     if isinstance(x, (list, tuple)):
         return [_jsonable(v) for v in x]
     return x
+
+
+def with_overrides(cfg: Any, sets: list[str]) -> Any:
+    """``cfg`` with ``SECTION.KEY=VALUE`` overrides (VALUE parsed as JSON, else kept as a string; a list for a
+    tuple field), e.g. ``backbone.feat_dim=144`` or ``backbone.blocks=["self","cross","self","cross"]``.
+    An unknown section or key, or a value the config rejects, is a ValueError naming the override."""
+    d = cfg.to_dict()
+    for item in sets:
+        key, sep, raw = item.partition("=")
+        section, dot, name = key.strip().partition(".")
+        if not sep or not dot or not name:
+            raise ValueError(f"override {item!r}: expected SECTION.KEY=VALUE")
+        if not isinstance(d.get(section), dict) or name not in d[section]:
+            raise ValueError(f"override {item!r}: no config key {section}.{name}")
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        old = d[section][name]
+        if isinstance(old, (int, float)) and not isinstance(old, bool) and (
+                isinstance(value, bool) or not isinstance(value, (int, float))):
+            raise ValueError(f"override {item!r}: {section}.{name} takes a number")
+        if isinstance(old, list) and not isinstance(value, list):
+            raise ValueError(f"override {item!r}: {section}.{name} takes a JSON list")
+        d[section][name] = value
+    return type(cfg).from_dict(d)
 
 
 def with_features(cfg: Any, features: str) -> Any:

@@ -272,7 +272,13 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--features", choices=("ppf", "oriented"), default=None,
                     help="patch feature set (service.pipeline.preprocess; default: the config's, \"ppf\" for every "
                          "committed model); a set other than ppf caches its data under <cache>/<name>-<set>")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="override a model config value (JSON), e.g. backbone.feat_dim=144 denoiser.feat_dim=144; "
+                         "repeat for each; give them again with --resume. Not preprocess.* (the cache holds "
+                         "preprocessed data): use --features")
     args = ap.parse_args(argv)
+    if any(s.strip().startswith("preprocess.") for s in args.set):
+        ap.error("--set preprocess.* is not allowed: the cached training data hold preprocessed features")
 
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
@@ -291,6 +297,14 @@ def main(argv: list[str] | None = None) -> None:
     if args.features:
         from models.config import with_features
         cfg = with_features(cfg, args.features)
+    if args.set:
+        from models.config import with_overrides
+        try:
+            cfg = with_overrides(cfg, args.set)
+            DiffReg(cfg)   # the model's own checks (feat_dim agreement, divisibility) before any data work
+        except (ValueError, TypeError) as e:
+            ap.error(str(e))
+
     def cache_dir(split: str) -> Path:
         """<cache>/<split>, with "-<set>" appended for a feature set other than ppf (the files hold features)."""
         return args.cache / (split if cfg.preprocess.features == "ppf" else f"{split}-{cfg.preprocess.features}")

@@ -36,14 +36,14 @@ def test_tiny_training_runs_and_resumes(tmp_path: Path) -> None:
 
 def test_tiny_nonrigid_oriented_training_has_its_own_name(tmp_path: Path) -> None:
     """--tiny --variant nonrigid writes diffreg-nonrigid-tiny-*.pt (not the pc2pc name, so a tiny pc2pc checkpoint
-    in the same --out does not block it) with the non-rigid settings and the requested feature set."""
+    in the same --out does not block it) with the non-rigid settings, the requested feature set and --set values."""
     out = tmp_path / "out"
     out.mkdir()
     (out / "diffreg-pc2pc-tiny-0.0.0.pt").write_bytes(b"not this one")
     name = f"smoke-nr-{tmp_path.name}"
     cmd = [sys.executable, "-m", "models.train", "--tiny", "--variant", "nonrigid", "--features", "oriented",
            "--name", name, "--scenes", "2", "--steps", "2", "--val-every", "1000", "--val-steps", "1",
-           "--threads", "1", "--cache", str(tmp_path / "cache"), "--out", str(out)]
+           "--threads", "1", "--cache", str(tmp_path / "cache"), "--out", str(out), "--set", "backbone.hidden_dim=20"]
     try:
         subprocess.run(cmd, cwd=ROOT, check=True, capture_output=True, timeout=900)
         import torch
@@ -52,6 +52,8 @@ def test_tiny_nonrigid_oriented_training_has_its_own_name(tmp_path: Path) -> Non
         assert c["model_name"] == "diffreg-nonrigid-tiny" and c["variant"] == "nonrigid" and ck["step"] == 2
         assert c["matching"]["noise"] == "deformable" and c["preprocess"]["features"] == "oriented"
         assert c["backbone"]["patch_feat_dim"] == 9 and c["backbone"]["rel_signed"]
+        assert c["backbone"]["hidden_dim"] == 20                            # --set reached the saved config
+        assert ck["model"]["backbone.encoder.local.0.weight"].shape[0] == 20   # and the model trained with it
         assert (tmp_path / "cache" / "deform-train-oriented").is_dir()
     finally:
         import shutil
