@@ -1,5 +1,6 @@
-"""Patch feature sets side by side: training curves and matching quality of models that differ in
-``preprocess.features`` ("ppf", mirror-invariant; "oriented", not), from files other commands wrote.
+"""Patch feature sets (and model sizes) side by side: training curves and matching quality of models that
+differ in ``preprocess.features`` ("ppf", mirror-invariant; "oriented", not) or in width and depth, from files
+other commands wrote.
 
     python bench/feature_sets.py      # the committed A/B -> bench/results/feature_sets.json and .png
 
@@ -35,6 +36,12 @@ DEFAULT_ARMS = [
      RES / "nonrigid-tuning-or-cont2-60.json", 8000),
     ("oriented, 3000 more at lr 4e-4 (not kept)", RES / "feature-or-cont3.train-log.jsonl",
      RES / "nonrigid-tuning-or-cont3-60.json", 13000),
+    # model size: 2.3 M parameters instead of 0.85 M (models.train --set backbone.feat_dim=144 denoiser.feat_dim=144
+    # backbone.hidden_dim=96 and six backbone blocks instead of four), otherwise the "oriented" arms' commands
+    ("oriented, 2.7x parameters, from scratch", RES / "feature-or-big.train-log.jsonl",
+     RES / "nonrigid-tuning-or-big-60.json", 0),
+    ("oriented, 2.7x parameters, continued", RES / "feature-or-big-cont.train-log.jsonl",
+     RES / "nonrigid-tuning-or-big-cont-60.json", 3000),
 ]
 SPLITS = ("4dmatch", "4dlomatch")
 
