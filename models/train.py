@@ -279,6 +279,8 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
     if any(s.strip().startswith("preprocess.") for s in args.set):
         ap.error("--set preprocess.* is not allowed: the cached training data hold preprocessed features")
+    if any(s.strip().split("=")[0].strip() in ("backbone.patch_feat_dim", "backbone.rel_signed") for s in args.set):
+        ap.error("--set backbone.patch_feat_dim / backbone.rel_signed follow the feature set: use --features")
 
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))

@@ -42,6 +42,8 @@ def test_bad_overrides_are_named(item: str, message: str) -> None:
 
 @pytest.mark.parametrize("sets, message", [
     (["preprocess.patch_k=16"], "preprocess"),                        # the cache holds preprocessed data
+    (["backbone.patch_feat_dim=9"], "use --features"),                 # it must agree with the feature set
+    (["backbone.rel_signed=true"], "use --features"),
     (["backbone.feat_dim=144"], "feat_dim must match"),               # the model's own check, before any data
     (["backbone.hidden_dim=x"], "takes a number"),
 ])
