@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 import json
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any, Literal, Mapping
 
 
 @dataclass(frozen=True)
@@ -152,16 +152,20 @@ def _jsonable(x: Any) -> Any:
     return x
 
 
-def with_overrides(cfg: Any, sets: list[str]) -> Any:
+def with_overrides(cfg: Any, sets: list[str], refused: Mapping[str, str] | None = None) -> Any:
     """``cfg`` with ``SECTION.KEY=VALUE`` overrides (VALUE parsed as JSON, else kept as a string; a list for a
     tuple field), e.g. ``backbone.feat_dim=144`` or ``backbone.blocks=["self","cross","self","cross"]``.
-    An unknown section or key, or a value the config rejects, is a ValueError naming the override."""
+    An unknown section or key, a key ``refused`` names (as ``SECTION`` or ``SECTION.KEY``, with the reason), or
+    a value the config rejects, is a ValueError naming the override."""
     d = cfg.to_dict()
     for item in sets:
         key, sep, raw = item.partition("=")
         section, dot, name = key.strip().partition(".")
         if not sep or not dot or not name:
             raise ValueError(f"override {item!r}: expected SECTION.KEY=VALUE")
+        reason = (refused or {}).get(section) or (refused or {}).get(f"{section}.{name}")
+        if reason:
+            raise ValueError(f"override {item!r} is not allowed: {reason}")
         if not isinstance(d.get(section), dict) or name not in d[section]:
             raise ValueError(f"override {item!r}: no config key {section}.{name}")
         try:

@@ -277,10 +277,6 @@ def main(argv: list[str] | None = None) -> None:
                          "repeat for each; give them again with --resume. Not preprocess.* (the cache holds "
                          "preprocessed data): use --features")
     args = ap.parse_args(argv)
-    if any(s.strip().startswith("preprocess.") for s in args.set):
-        ap.error("--set preprocess.* is not allowed: the cached training data hold preprocessed features")
-    if any(s.strip().split("=")[0].strip() in ("backbone.patch_feat_dim", "backbone.rel_signed") for s in args.set):
-        ap.error("--set backbone.patch_feat_dim / backbone.rel_signed follow the feature set: use --features")
 
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
@@ -302,7 +298,10 @@ def main(argv: list[str] | None = None) -> None:
     if args.set:
         from models.config import with_overrides
         try:
-            cfg = with_overrides(cfg, args.set)
+            cfg = with_overrides(cfg, args.set, refused={
+                "preprocess": "the cached training data hold preprocessed features",
+                "backbone.patch_feat_dim": "it follows the feature set: use --features",
+                "backbone.rel_signed": "it follows the feature set: use --features"})
             DiffReg(cfg)   # the model's own checks (feat_dim agreement, divisibility) before any data work
         except (ValueError, TypeError) as e:
             ap.error(str(e))

@@ -1,7 +1,6 @@
 """Tier 2, torch vs ORT for the non-rigid variant: Gaussian x_T, sigmoid before the warp's Sinkhorn, the loop."""
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
 

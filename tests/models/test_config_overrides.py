@@ -55,3 +55,11 @@ def test_train_refuses_bad_sets_before_any_work(tmp_path: Path, sets: list[str],
     r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and message in r.stderr
     assert not (tmp_path / "cache").exists() and not (ROOT / "runs" / f"sets-{tmp_path.name}").exists()
+
+
+def test_refused_keys_name_their_reason() -> None:
+    refused = {"preprocess": "cached", "backbone.rel_signed": "use --features"}
+    for item, reason in [("preprocess.patch_k=16", "cached"), ("backbone.rel_signed=true", "use --features")]:
+        with pytest.raises(ValueError, match=f"not allowed: {reason}"):
+            with_overrides(DiffRegConfig(), [item], refused)
+    assert with_overrides(DiffRegConfig(), ["backbone.hidden_dim=32"], refused).backbone.hidden_dim == 32
