@@ -82,20 +82,30 @@ def _png(a: np.ndarray) -> bytes:
     return b.getvalue()
 
 
-def _ply(points: np.ndarray) -> bytes:
-    head = (f"ply\nformat binary_little_endian 1.0\nelement vertex {len(points)}\nproperty float x\n"
-            "property float y\nproperty float z\nend_header\n")
-    return head.encode() + np.asarray(points, "<f4").tobytes()
+def _ply(points: np.ndarray, colors: np.ndarray | None = None) -> bytes:
+    """Binary PLY of float x, y, z (+ uchar red, green, blue when ``colors`` (n, 3) uint8 is given)."""
+    props = ["float x", "float y", "float z"] + (["uchar red", "uchar green", "uchar blue"] if colors is not None else [])
+    head = (f"ply\nformat binary_little_endian 1.0\nelement vertex {len(points)}\n"
+            + "".join(f"property {p}\n" for p in props) + "end_header\n")
+    if colors is None:
+        return head.encode() + np.asarray(points, "<f4").tobytes()
+    rec = np.zeros(len(points), np.dtype([("xyz", "<f4", 3), ("rgb", "u1", 3)]))
+    rec["xyz"], rec["rgb"] = points, colors
+    return head.encode() + rec.tobytes()
 
 
-def resample(cloud: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
-    """Exactly n points: a random subset, or every point plus jittered (3 mm) copies of random ones."""
+def resample(cloud: np.ndarray, n: int, rng: np.random.Generator, colors: np.ndarray | None = None
+             ) -> tuple[np.ndarray, np.ndarray | None]:
+    """Exactly n points: a random subset, or every point plus jittered (3 mm) copies of random ones; the
+    colours (n, 3) follow their points."""
     if n <= 0 or len(cloud) == n:
-        return cloud
+        return cloud, colors
     if len(cloud) > n:
-        return cloud[np.sort(rng.choice(len(cloud), n, replace=False))]
-    extra = cloud[rng.choice(len(cloud), n - len(cloud))] + rng.normal(0.0, 0.003, (n - len(cloud), 3))
-    return np.concatenate([cloud, extra])
+        keep = np.sort(rng.choice(len(cloud), n, replace=False))
+        return cloud[keep], None if colors is None else colors[keep]
+    pick = rng.choice(len(cloud), n - len(cloud))
+    extra = cloud[pick] + rng.normal(0.0, 0.003, (n - len(cloud), 3))
+    return np.concatenate([cloud, extra]), None if colors is None else np.concatenate([colors, colors[pick]])
 
 
 def synthetic_cases(count: int, width: int, height: int, cloud_points: int, start: int = 0,
@@ -108,9 +118,10 @@ def synthetic_cases(count: int, width: int, height: int, cloud_points: int, star
     for seed in (TEST_SEEDS if seeds is None else seeds)[start:start + count]:
         t0 = time.perf_counter()
         s = make_rgbd_sample(seed, width, height)
-        cloud = resample(s.cloud, cloud_points, rng)
+        cloud, colors = resample(s.cloud, cloud_points, rng, s.cloud_colors)
         k = Intrinsics(float(s.K[0, 0]), float(s.K[1, 1]), float(s.K[0, 2]), float(s.K[1, 2]))
-        out.append({"name": f"rgbd_{seed}", "seed": seed, "image": s.image, "depth": s.depth, "cloud": cloud, "k": k,
+        out.append({"name": f"rgbd_{seed}", "seed": seed, "image": s.image, "depth": s.depth, "cloud": cloud,
+                    "cloud_colors": colors, "k": k,
                     "depth_scale": 1000.0, "gt": s.T_cloud_to_camera, "overlap": s.overlap,
                     "cloud_points_generated": len(s.cloud)})
         print(f"  generated {seed}: {len(s.cloud)} -> {len(cloud)} points, overlap {s.overlap:.2f} "
@@ -332,6 +343,12 @@ def main() -> None:
         notes.append(f"no i2c model in {args.i2c_model_dir}: RGB-only route matching not measured")
     if depth_dir is None:
         notes.append(f"no depth model in {args.depth_model_dir}: RGB-only route depth not measured")
+    i2c_needs_color = i2c_dir is not None and bool(json.loads((i2c_dir / "manifest.json").read_text())
+                                                   ["config"].get("fusion", {}).get("cloud_color", False))
+    if i2c_needs_color:
+        notes.append("route matching's model matches colours (fusion.cloud_color): the synthetic clouds are sent "
+                     "with their colours (PLY red, green, blue); the real 7-Scenes clouds have none, so it is not "
+                     "measured on them")
     client = make_client(rigid_dir, i2c_dir, args.threads, depth_dir=depth_dir)
     client.__enter__()                                                     # runs the lifespan (loads the models)
     models = client.get("/models").json()
@@ -366,10 +383,12 @@ def main() -> None:
         results["per_pair"][split] = []
         for i, case in enumerate(cases):
             case["image_png"], case["depth_png"], case["cloud_ply"] = (_png(case["image"]), _png(case["depth"]),
-                                                                       _ply(case["cloud"]))
+                                                                       _ply(case["cloud"], case.get("cloud_colors")))
             entry: dict[str, Any] = {"name": case["name"], "cloud_points": len(case["cloud"]),
                                      "overlap": None if case["overlap"] is None else round(case["overlap"], 4)}
             for mname, fn in methods.items():
+                if mname == "diffreg_rgb_matching" and i2c_needs_color and case.get("cloud_colors") is None:
+                    continue                                               # a colour model, a cloud without
                 out = fn(case)
                 err = pose_errors(out["T"], case["gt"], case["cloud"])
                 row = {**err, **{k: v for k, v in out.items() if k != "T"}}

@@ -15,7 +15,9 @@ Graph contract (all float32):
               img_pixels (num_patches, 2) patch centres (u, v) in pixels, row-major, num_patches =
               (height / 8) (width / 8) (``models.data.i2c_dataset.patch_grid``);
               cloud_patch_feats (num_cloud, k, 7), cloud_point_feats (num_cloud, 4), cloud_points_c
-              (num_cloud, 3), cloud_normals_c (num_cloud, 3) from ``service.pipeline.preprocess.prepare_cloud``
+              (num_cloud, 3), cloud_normals_c (num_cloud, 3) from ``service.pipeline.preprocess.prepare_cloud``,
+              and for a model with ``fusion.cloud_color`` cloud_patch_colors (num_cloud, k, 3) RGB in [0, 1]
+              (``CloudInputs.patch_colors``)
               -> img_feats (num_patches, d), cloud_feats (num_cloud, d)
     denoiser  x_t (num_patches, num_cloud), t (1,) training-timestep value, img_feats, cloud_feats,
               img_pixels, cloud_points_c -> x0_pred (num_patches, num_cloud) in [0, 1]
@@ -44,6 +46,7 @@ from models.i2c import DiffRegI2C  # noqa: E402
 
 BACKBONE_INPUTS = ("image", "img_pixels", "cloud_patch_feats", "cloud_point_feats", "cloud_points_c",
                    "cloud_normals_c")
+COLOR_INPUT = "cloud_patch_colors"                # (num_cloud, k, 3) RGB in [0, 1]: fusion.cloud_color models only
 BACKBONE_OUTPUTS = ("img_feats", "cloud_feats")
 DENOISER_INPUTS = ("x_t", "t", "img_feats", "cloud_feats", "img_pixels", "cloud_points_c")
 DENOISER_OUTPUTS = ("x0_pred",)
@@ -55,6 +58,7 @@ DYNAMIC = {
     "backbone": {"image": {2: "height", 3: "width"}, "img_pixels": {0: "num_patches"},
                  "cloud_patch_feats": {0: "num_cloud"}, "cloud_point_feats": {0: "num_cloud"},
                  "cloud_points_c": {0: "num_cloud"}, "cloud_normals_c": {0: "num_cloud"},
+                 COLOR_INPUT: {0: "num_cloud"},
                  "img_feats": {0: "num_patches"}, "cloud_feats": {0: "num_cloud"}},
     "denoiser": {"x_t": {0: "num_patches", 1: "num_cloud"}, "img_feats": {0: "num_patches"},
                  "cloud_feats": {0: "num_cloud"}, "img_pixels": {0: "num_patches"},
@@ -74,6 +78,21 @@ class I2CBackboneGraph(nn.Module):
                 cloud_point_feats: torch.Tensor, cloud_points_c: torch.Tensor, cloud_normals_c: torch.Tensor
                 ) -> tuple[torch.Tensor, torch.Tensor]:
         return self.backbone(image, img_pixels, cloud_patch_feats, cloud_point_feats, cloud_points_c, cloud_normals_c)
+
+
+class I2CColorBackboneGraph(I2CBackboneGraph):
+    """``I2CBackboneGraph`` plus cloud_patch_colors (M, k, 3), for a model with ``fusion.cloud_color``."""
+
+    def forward(self, image: torch.Tensor, img_pixels: torch.Tensor, cloud_patch_feats: torch.Tensor,  # type: ignore[override]
+                cloud_point_feats: torch.Tensor, cloud_points_c: torch.Tensor, cloud_normals_c: torch.Tensor,
+                cloud_patch_colors: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.backbone(image, img_pixels, cloud_patch_feats, cloud_point_feats, cloud_points_c, cloud_normals_c,
+                             cloud_patch_colors)
+
+
+def backbone_input_names(cfg: I2CConfig) -> tuple[str, ...]:
+    """The backbone graph's inputs: BACKBONE_INPUTS, plus COLOR_INPUT for a colour model."""
+    return BACKBONE_INPUTS + ((COLOR_INPUT,) if cfg.fusion.cloud_color else ())
 
 
 class I2CDenoiserGraph(nn.Module):
@@ -100,9 +119,10 @@ def backbone_inputs(cfg: I2CConfig, width: int, height: int, num_cloud: int, see
     """Random backbone inputs of the right shapes (cloud a few metres across, like the training clouds)."""
     g = torch.Generator().manual_seed(seed)
     k, p = cfg.preprocess.patch_k, cfg.point
-    return (torch.rand(1, 3, height, width, generator=g), torch.from_numpy(patch_grid(width, height, cfg.image.stride)),
+    base = (torch.rand(1, 3, height, width, generator=g), torch.from_numpy(patch_grid(width, height, cfg.image.stride)),
             torch.rand(num_cloud, k, p.patch_feat_dim, generator=g), torch.rand(num_cloud, p.point_feat_dim, generator=g),
             torch.randn(num_cloud, 3, generator=g), _unit(num_cloud, g))
+    return base + ((torch.rand(num_cloud, k, 3, generator=g),) if cfg.fusion.cloud_color else ())
 
 
 def denoiser_inputs(cfg: I2CConfig, num_patches: int, num_cloud: int, seed: int = 0, t: float = 500.0
@@ -123,7 +143,7 @@ def backbone_parity(module: nn.Module, path: Path, cfg: I2CConfig) -> float:
     """Max abs torch-vs-ORT difference of the backbone over BACKBONE_PARITY (two image sizes, P != M); raises
     outside the export_onnx tolerance."""
     return parity_check(module, path, ((f"{w}x{h}, M = {m}", backbone_inputs(cfg, w, h, m, seed=m))
-                                       for (w, h), m in BACKBONE_PARITY), BACKBONE_INPUTS)
+                                       for (w, h), m in BACKBONE_PARITY), backbone_input_names(cfg))
 
 
 def export(model: DiffRegI2C, cfg: I2CConfig, out: Path, source: str) -> dict[str, Any]:
@@ -135,10 +155,11 @@ def export(model: DiffRegI2C, cfg: I2CConfig, out: Path, source: str) -> dict[st
     try:
         entries: dict[str, Any] = {}
         # eval(): torch.onnx.export restores the wrapper's mode afterwards, which would flip BatchNorm back
-        bb = I2CBackboneGraph(model).eval()
+        bb = (I2CColorBackboneGraph if cfg.fusion.cloud_color else I2CBackboneGraph)(model).eval()
         path = stage / "backbone.onnx"
-        _export(bb, backbone_inputs(cfg, *EXPORT_IMAGE, EXPORT_CLOUD), path, BACKBONE_INPUTS, BACKBONE_OUTPUTS,
-                DYNAMIC["backbone"])
+        names = backbone_input_names(cfg)
+        _export(bb, backbone_inputs(cfg, *EXPORT_IMAGE, EXPORT_CLOUD), path, names, BACKBONE_OUTPUTS,
+                {k: v for k, v in DYNAMIC["backbone"].items() if k in names or k in BACKBONE_OUTPUTS})
         _add_metadata(path, cfg, "backbone")   # type: ignore[arg-type]  # duck-typed: to_dict, model_name, version
         diff_b = backbone_parity(bb, path, cfg)
         print(f"backbone.onnx: parity max abs diff {diff_b:.2e} over ((W, H), M) in {BACKBONE_PARITY}")
@@ -157,7 +178,7 @@ def export(model: DiffRegI2C, cfg: I2CConfig, out: Path, source: str) -> dict[st
         print(f"denoiser.onnx: parity max abs diff {diff_d:.2e} over (P, M) in export_onnx.PARITY_SIZES")
         entries["denoiser"] = {"file": path.name, "sha256": sha256(path), "opset": OPSET, **_io_spec(path),
                                "parity_max_abs_diff": diff_d}
-        for name, ins in (("backbone", BACKBONE_INPUTS), ("denoiser", DENOISER_INPUTS)):
+        for name, ins in (("backbone", names), ("denoiser", DENOISER_INPUTS)):
             got = [i["name"] for i in entries[name]["inputs"]]
             if got != list(ins):
                 raise RuntimeError(f"{name}: exported inputs {got} != {list(ins)}")

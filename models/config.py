@@ -260,6 +260,8 @@ class FusionConfig:
     blocks: tuple[str, ...] = ("self", "cross", "self", "cross")
     num_heads: int = 4
     rope_pixel: float = 1.0            # 2-D rotary PE unit, in patch strides
+    cloud_color: bool = False          # a colour encoder (PointNet over each patch's neighbour RGB and shape
+                                       # features) adds to the superpoint features: needs a coloured cloud
 
 
 @dataclass(frozen=True)

@@ -180,6 +180,12 @@ class I2CBackbone(nn.Module):
         self.stride, self.rope_pixel, self.dim = float(im.stride), fu.rope_pixel, d
         self.image = ImageBackbone(tuple(im.channels), d, tuple(im.mean), tuple(im.std))
         self.encoder = PatchEncoder(p.patch_feat_dim, p.point_feat_dim, p.hidden_dim, d)   # rigid, warm-started
+        # colour: neighbour [shape features, RGB, RGB - patch mean] -> d, added to the shape features; its last
+        # layer starts at zero, so a warm start from a colour-blind checkpoint starts as that model
+        self.color = PatchEncoder(p.patch_feat_dim + 6, 3, p.hidden_dim, d) if fu.cloud_color else None
+        if self.color is not None:
+            nn.init.zeros_(self.color.head[-1].weight)
+            nn.init.zeros_(self.color.head[-1].bias)
         self.geo = GeometricEmbedding(p.rel_dim, p.rel_freqs, p.rel_sigma, p.rel_signed)  # rigid, warm-started
         self.blocks = tuple(fu.blocks)
         self.img_layers = nn.ModuleList([AttentionLayer(d, fu.num_heads) for _ in fu.blocks])
@@ -187,10 +193,16 @@ class I2CBackbone(nn.Module):
                                            for b in fu.blocks])
 
     def forward(self, image: torch.Tensor, img_pixels: torch.Tensor, cloud_patch: torch.Tensor,
-                cloud_point: torch.Tensor, cloud_xyz: torch.Tensor, cloud_normals: torch.Tensor
-                ) -> tuple[torch.Tensor, torch.Tensor]:
+                cloud_point: torch.Tensor, cloud_xyz: torch.Tensor, cloud_normals: torch.Tensor,
+                cloud_colors: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """cloud_colors (M, k, 3) RGB in [0, 1]: required with ``fusion.cloud_color``, ignored without."""
         fi = self.image(image)                                             # (P, d)
         fc = self.encoder(cloud_patch, cloud_point)                        # (M, d)
+        if self.color is not None:
+            if cloud_colors is None:
+                raise ValueError("this model (fusion.cloud_color) needs cloud_colors")
+            mean = cloud_colors.mean(dim=1)                                # (M, 3)
+            fc = fc + self.color(torch.cat([cloud_patch, cloud_colors, cloud_colors - mean[:, None, :]], dim=2), mean)
         pe = rope2d_cos_sin(img_pixels / self.stride, self.dim, self.rope_pixel)
         # laid out (M, rel_dim, M) in memory: AttentionLayer transposes it back, which is then contiguous,
         # instead of copying an (M, M, rel_dim) tensor in every layer (23 ms each at M = 512)

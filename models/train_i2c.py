@@ -31,6 +31,7 @@ of the correspondences (GT patch point within ``gt_radius`` of its superpoint).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -76,12 +77,14 @@ def sample_tensors(s: I2CSample) -> dict[str, torch.Tensor]:
     return {"image": image_tensor(s.image), "img_pixels": torch.from_numpy(s.img_pixels),
             "cloud_patch": torch.from_numpy(c.patch_feats), "cloud_point": torch.from_numpy(c.point_feats),
             "cloud_xyz": torch.from_numpy(c.points_c), "cloud_normals": torch.from_numpy(c.normals_c),
-            "gt": gt, "matches": matches, "img_points": torch.from_numpy(s.img_points.astype(np.float32))}
+            "gt": gt, "matches": matches, "img_points": torch.from_numpy(s.img_points.astype(np.float32)),
+            **({} if c.patch_colors is None else {"cloud_colors": torch.from_numpy(c.patch_colors)})}
 
 
 def backbone_args(b: dict[str, torch.Tensor]) -> tuple[torch.Tensor, ...]:
     """The backbone's positional arguments, in the order of export.export_i2c.BACKBONE_INPUTS."""
-    return tuple(b[k] for k in ("image", "img_pixels", "cloud_patch", "cloud_point", "cloud_xyz", "cloud_normals"))
+    keys = ("image", "img_pixels", "cloud_patch", "cloud_point", "cloud_xyz", "cloud_normals")
+    return tuple(b[k] for k in keys) + ((b["cloud_colors"],) if "cloud_colors" in b else ())
 
 
 def set_mode(model: DiffRegI2C, train: bool, freeze_points: bool) -> None:
@@ -381,8 +384,12 @@ def init_weights(model: DiffRegI2C, path: Path) -> str:
     """--init: a pc2pc checkpoint warm-starts the cloud branch, an i2c checkpoint gives all weights."""
     ck = torch.load(path, map_location="cpu", weights_only=False)
     if ck["config"].get("variant") == "i2c":
-        model.load_state_dict(ck["model"])
-        return f"all weights from {path.name}"
+        missing, unexpected = model.load_state_dict(ck["model"], strict=False)
+        new = [k for k in missing if not k.startswith("backbone.color.")]
+        if new or unexpected:
+            raise SystemExit(f"--init {path}: its weights do not fit this model (missing {new[:4]}, "
+                             f"unexpected {unexpected[:4]})")
+        return f"all weights from {path.name}" + (" (colour encoder fresh)" if missing else "")
     copied = model.warm_start_points(ck["model"], tuple(ck["config"]["backbone"]["blocks"]))
     return f"{len(copied)} point-branch tensors from {path.name}"
 
@@ -401,12 +408,19 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--init", default=str(PC2PC), help="pc2pc or i2c checkpoint, or 'none'")
     ap.add_argument("--train-points", action="store_true",
                     help="also train the warm-started point encoder and geometric embedding (about 2x slower)")
+    ap.add_argument("--cloud-color", action="store_true",
+                    help="use the cloud's colours (fusion.cloud_color): the model then needs a coloured cloud")
+    ap.add_argument("--version", default=None, help="model version written into the checkpoint and its name")
     add_run_args(ap, "building the sample cache")
     args = ap.parse_args(argv)
 
     torch.set_num_threads(args.threads or (os.cpu_count() or 1))
     torch.set_flush_denormal(True)                 # tiny Sinkhorn probabilities: denormals made steps 3x slower
     cfg = tiny_i2c_config() if args.tiny else i2c_config()
+    if args.cloud_color:
+        cfg = dataclasses.replace(cfg, fusion=dataclasses.replace(cfg.fusion, cloud_color=True))
+    if args.version:
+        cfg = dataclasses.replace(cfg, version=args.version)
     freeze = not args.train_points
     run_dir = ROOT / "runs" / args.name
     final = final_checkpoint(args.out, cfg, args.overwrite)

@@ -25,7 +25,8 @@ from service.pipeline import Progress, Prior, RegistrationPipeline, Registration
 from service.pipeline.image_to_cloud import ImageToCloudPipeline, ImageToCloudResult
 from service.pipeline.images import Intrinsics, check_depth, check_intrinsics, decode_depth, decode_image
 from service.pipeline.nonrigid import NonRigidPipeline, NonRigidResult
-from service.pipeline.parse import apply_units, check_geometry, parse_cloud, parse_points_json, scale_warning
+from service.pipeline.parse import (apply_units, check_geometry, parse_cloud, parse_cloud_colors, parse_points_json,
+                                    scale_warning)
 from service.schemas import (ImageToCloudResponse, NonRigidResponse, Problem, RegisterJSON, RegisterOptions,
                              RegisterResponse, image_to_cloud_response, nonrigid_response, register_response)
 from service.settings import Settings
@@ -151,6 +152,7 @@ class ImageToCloudInputs:
     intrinsics: Intrinsics
     opts: RegisterOptions
     warnings: list[str] = field(default_factory=list)
+    cloud_colors: np.ndarray | None = None  # (n, 3) RGB in [0, 1] when the cloud file has them (PLY)
 
 
 _I2C_FILES = ("image", "cloud", "depth")
@@ -166,8 +168,8 @@ def decode_i2c(image: bytes, depth: bytes | None, cloud: bytes, cloud_name: str 
     if depth is not None:
         dep = decode_depth(depth, field="depth", max_pixels=settings.max_image_pixels)
         check_depth(dep, img.shape, settings.min_points)
-    pts = parse_cloud(cloud, cloud_name, field="cloud", **limits)
-    return ImageToCloudInputs(img, dep, pts, k, opts, notes)
+    pts, colors = parse_cloud_colors(cloud, cloud_name, field="cloud", **limits)
+    return ImageToCloudInputs(img, dep, pts, k, opts, notes, colors)
 
 
 async def _parse_i2c_form(files: dict[str, UploadFile], fields: dict[str, Any], settings: Settings,
@@ -394,7 +396,8 @@ def image_to_cloud_call(pipeline: ImageToCloudPipeline, inp: ImageToCloudInputs,
     def call_i2c(progress: Progress) -> ImageToCloudResult:
         r = pipeline.register(inp.image, cloud, inp.intrinsics, inp.depth, depth_scale, num_steps=opts.num_steps,
                               seed=opts.seed, num_hypotheses=k_hyp, refine=opts.refine, voxel_size=opts.voxel_size,
-                              progress=progress, escalate_to=escalate, rgb_route=opts.rgb_route)
+                              progress=progress, escalate_to=escalate, rgb_route=opts.rgb_route,
+                              cloud_colors=inp.cloud_colors)
         r.transformation[:3, 3] /= f_m                                     # back in the cloud's units
         return r
     return call_i2c, timeout_s, warnings

@@ -91,7 +91,7 @@ def build_sample(seed: int, width: int, height: int, stride: int, radius: float,
         return out
     s = make_rgbd_sample(seed, width, height, cloud_views)
     center = s.cloud.mean(0)
-    ci = prepare_cloud(s.cloud - center, pre)
+    ci = prepare_cloud(s.cloud - center, pre, s.cloud_colors.astype(np.float64) / 255.0)
     shift = np.eye(4)
     shift[:3, 3] = center
     T = s.T_cloud_to_camera @ shift                                        # centred cloud frame -> camera
@@ -102,6 +102,7 @@ def build_sample(seed: int, width: int, height: int, stride: int, radius: float,
     arrays = {"image": s.image, "K": s.K, "T_cloud_to_camera": T, "img_points": pts.astype(np.float32),
               "points_c": ci.points_c, "patch_feats": ci.patch_feats.astype(np.float16),
               "point_feats": ci.point_feats, "normals_c": ci.normals_c, "metric_points": sub.astype(np.float32),
+              "patch_colors": ci.patch_colors.astype(np.float16),
               "matches": matches, "overlap": np.array(s.overlap), "stride": np.array(stride),
               "radius": np.array(radius)}
     return save_npz(out, arrays)
@@ -152,6 +153,13 @@ def color_jitter(image: np.ndarray, rng: np.random.Generator, strength: float = 
     return np.clip(x, 0.0, 1.0).astype(np.float32)
 
 
+def cloud_color_jitter(colors: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Milder photometric change of the cloud's colours (another capture's exposure and white balance):
+    (..., 3) in [0, 1] -> same, clipped."""
+    x = colors * np.exp(rng.uniform(-0.2, 0.2)) * np.exp(rng.uniform(-0.05, 0.05, size=3))
+    return np.clip(x, 0.0, 1.0).astype(np.float32)
+
+
 class I2CSampler:
     """Draws cached samples with fresh augmentation (``augment=False``: the cached frame, unjittered)."""
 
@@ -174,16 +182,19 @@ class I2CSampler:
         z = self._load(i)
         image = z["image"].astype(np.float32) / 255.0
         A = np.eye(4)
+        colors = z["patch_colors"].astype(np.float32) if "patch_colors" in z else None
         if augment and rng is not None:
             if jitter:
                 image = color_jitter(image, rng)
+                if colors is not None:
+                    colors = cloud_color_jitter(colors, rng)
             A[:3, :3] = random_rotation(rng)
             A[:3, 3] = rng.uniform(-1.0, 1.0, 3)
         R, t = A[:3, :3], A[:3, 3]
         pc = (z["points_c"].astype(np.float64) @ R.T + t).astype(np.float32)
         nc = (z["normals_c"].astype(np.float64) @ R.T).astype(np.float32)
         cloud = CloudInputs(np.zeros((0, 3), np.float32), pc, z["patch_feats"].astype(np.float32),
-                            z["point_feats"], nc)
+                            z["point_feats"], nc, patch_colors=colors)
         metric = (z["metric_points"].astype(np.float64) @ R.T + t).astype(np.float32)
         h, w = image.shape[:2]
         return I2CSample(image=image, K=z["K"], img_pixels=patch_grid(w, h, int(z["stride"])),

@@ -207,10 +207,11 @@ def _input_index(ci: CloudInputs, sp_idx: NDArray[np.float64], tree: cKDTree) ->
     return _uploaded_index(ci, _fine_index(ci, sp_idx, tree))
 
 
-def prepare_checked(points: NDArray[np.float64], pre: dict[str, Any], field_name: str) -> CloudInputs:
+def prepare_checked(points: NDArray[np.float64], pre: dict[str, Any], field_name: str,
+                    colors: NDArray[np.float64] | None = None) -> CloudInputs:
     """``prepare_cloud`` (re-centred metres) that refuses, with a 422 naming ``field_name``, a cloud too small
     to hold MIN_SUPERPOINTS superpoints (usually millimetres sent as metres). Every mode's first step."""
-    ci = prepare_cloud(points, pre)
+    ci = prepare_cloud(points, pre, colors)
     if len(ci.points_c) < MIN_SUPERPOINTS:
         ext = np.ptp(points, axis=0)
         raise BadInput(f"{field_name}: only {len(ci.points_c)} superpoints at the {pre['coarse_voxel']} m grid "

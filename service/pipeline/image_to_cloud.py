@@ -66,6 +66,7 @@ INLIER_PX_PER_WIDTH = 0.05     # RGB-D inlier gate: 5 % of the image width (32 p
 PNP_DEFAULTS = {"min_confidence": 0.05, "reprojection_px": 8.0, "ransac_iterations": 2000, "refine_iterations": 10}
 BACKBONE_INPUTS = ("image", "img_pixels", "cloud_patch_feats", "cloud_point_feats", "cloud_points_c",
                    "cloud_normals_c")                                    # export/export_i2c.py's graph contract
+COLOR_INPUT = "cloud_patch_colors"   # and a colour model's (fusion.cloud_color) extra backbone input
 BACKBONE_OUTPUTS = ("img_feats", "cloud_feats")
 DENOISER_INPUTS = ("x_t", "t", "img_feats", "cloud_feats", "img_pixels", "cloud_points_c")
 NOISE_KINDS = {"gaussian": "deformable", "deformable": "deformable", "rigid": "rigid"}   # -> ddim.initial_noise
@@ -277,7 +278,9 @@ class I2CModel:
         self.config = manifest.config
         self.backbone = manifest.open_graph("backbone", threads)
         self.denoiser = manifest.open_graph("denoiser", threads)
-        for graph, want in ((self.backbone, BACKBONE_INPUTS), (self.denoiser, DENOISER_INPUTS)):
+        self.needs_color = bool(self.config.get("fusion", {}).get("cloud_color", False))
+        want_bb = BACKBONE_INPUTS + ((COLOR_INPUT,) if self.needs_color else ())
+        for graph, want in ((self.backbone, want_bb), (self.denoiser, DENOISER_INPUTS)):
             got = [v.name for v in graph.session.get_inputs()]
             if sorted(got) != sorted(want):
                 raise ModelContractError(f"{graph.name}: inputs {got}; the image-to-cloud pipeline feeds {list(want)}")
@@ -313,9 +316,10 @@ class I2CModel:
         ms: dict[str, float] = {}
         tick("backbone", 0, 1)
         t0 = time.perf_counter()
+        color = {COLOR_INPUT: ci.patch_colors} if self.needs_color else {}
         bb = self.backbone.run(image=image01.transpose(2, 0, 1)[None], img_pixels=pixels,
                                cloud_patch_feats=ci.patch_feats, cloud_point_feats=ci.point_feats,
-                               cloud_points_c=ci.points_c, cloud_normals_c=ci.normals_c)
+                               cloud_points_c=ci.points_c, cloud_normals_c=ci.normals_c, **color)
         ms["backbone"] = round((time.perf_counter() - t0) * 1000.0, 2)
         schedule = DdimSchedule.from_manifest(self.manifest.data["schedule"], num_steps)
         feats = {"img_feats": bb["img_feats"], "cloud_feats": bb["cloud_feats"], "img_pixels": pixels,
@@ -385,10 +389,12 @@ class ImageToCloudPipeline:
                  num_steps: int | None = None, seed: int = 0, num_hypotheses: int = DEFAULT_HYPOTHESES,
                  refine: bool = True, voxel_size: float | None = None,
                  progress: Progress | None = None, escalate_to: int | None = ESCALATE_HYPOTHESES,
-                 rgb_route: str = "auto") -> ImageToCloudResult:
+                 rgb_route: str = "auto", cloud_colors: NDArray[np.floating] | None = None) -> ImageToCloudResult:
         """image (H, W, 3) uint8, cloud (n, 3) metres, intrinsics of the image, optional depth (H, W) registered
         to the image (value / depth_scale = metres) -> ImageToCloudResult (T_cloud_to_camera). Without depth,
-        ``rgb_route`` picks the RGB-only route: auto (the first of ``rgb_routes()``), depth or matching."""
+        ``rgb_route`` picks the RGB-only route: auto (the first of ``rgb_routes()``), depth or matching.
+        ``cloud_colors`` (n, 3) RGB in [0, 1]: the cloud's colours, which a colour i2c model (route matching)
+        needs; the other routes ignore them."""
         tick: Progress = progress or (lambda stage, done, total: None)
         cloud64 = np.asarray(cloud, np.float64)
         if depth is not None:
@@ -408,7 +414,7 @@ class ImageToCloudPipeline:
         if route == "depth":
             return self._rgb_lifted(image, cloud64, intrinsics, num_steps, seed, num_hypotheses, refine, voxel_size,
                                     tick, escalate_to)
-        return self._rgb(image, cloud64, intrinsics, num_steps, seed, num_hypotheses, tick)
+        return self._rgb(image, cloud64, intrinsics, num_steps, seed, num_hypotheses, tick, cloud_colors)
 
     # ---------------------------------------------------------------------------------------------- RGB-D
     def _rgbd(self, image: NDArray[np.uint8], cloud: F64, k: Intrinsics, depth: NDArray[np.integer],
@@ -520,17 +526,21 @@ class ImageToCloudPipeline:
 
     # ---------------------------------------------------------------------------------------------- RGB only
     def _rgb(self, image: NDArray[np.uint8], cloud: F64, k: Intrinsics, num_steps: int | None, seed: int,
-             num_hypotheses: int, tick: Progress) -> ImageToCloudResult:
+             num_hypotheses: int, tick: Progress, colors: NDArray[np.floating] | None = None) -> ImageToCloudResult:
         from PIL import Image
 
         m = self.i2c
         assert m is not None
+        if m.needs_color and colors is None:
+            raise BadInput("cloud: the RGB-only model of this server (route matching) matches colours, and this "
+                           "cloud has none: send a PLY with red, green and blue vertex properties, or the depth "
+                           "map too", field="cloud")
         h, w = image.shape[:2]
         ms: dict[str, float] = {}
         tick("preprocess", 0, 1)
         t0 = time.perf_counter()
         c = cloud.mean(0)                                                  # re-centre before float32 work
-        ci = prepare_checked(cloud - c, m.config["preprocess"], "cloud")
+        ci = prepare_checked(cloud - c, m.config["preprocess"], "cloud", colors if m.needs_color else None)
         iw, ih = m.input_size(w, h)
         small = image if (iw, ih) == (w, h) else \
             np.asarray(Image.fromarray(image).resize((iw, ih), Image.Resampling.BILINEAR), dtype=np.uint8)

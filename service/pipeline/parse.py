@@ -94,6 +94,8 @@ class _Ctx:
     min_points: int
     decompress_limit: int
     fmt: str = "cloud"
+    want_colors: bool = False
+    colors: np.ndarray | None = None  # (n, 3) float64 RGB in [0, 1], rows as the parsed points (PLY only)
 
     def bad(self, msg: str) -> BadInput:
         return BadInput(f"{self.field}: {msg}", field=self.field)
@@ -151,11 +153,33 @@ def parse_cloud(
     Raises BadInput / UnsupportedFormat / TooLarge / TooFewPoints, and nothing else.
     ``max_decompressed_bytes`` caps the output of a gzip wrapper (default: ``default_decompress_limit``).
     """
+    return parse_cloud_colors(data, filename, max_points=max_points, min_points=min_points, field=field,
+                              max_decompressed_bytes=max_decompressed_bytes, colors=False)[0]
+
+
+def parse_cloud_colors(
+    data: bytes,
+    filename: str | None = None,
+    *,
+    max_points: int = DEFAULT_MAX_POINTS,
+    min_points: int = 3,
+    field: str = "cloud",
+    max_decompressed_bytes: int | None = None,
+    colors: bool = True,
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """As ``parse_cloud``, plus the points' colours: -> (xyz (N, 3), RGB (N, 3) float64 in [0, 1] or None).
+
+    Colours are read from PLY vertex properties red / green / blue (also r / g / b, diffuse_red ...):
+    integer types scaled by their maximum (uchar: 255, ushort: 65535), float types taken as given when
+    within [0, 1], else as 0-255. Other formats, or a PLY without them, give None.
+    """
     ctx = _make_ctx(field, max_points, min_points, max_decompressed_bytes)
+    ctx.want_colors = bool(colors)
     try:
         # casts of signalling NaNs / out-of-range values would warn; they are caught as non-finite instead
         with np.errstate(invalid="ignore", over="ignore"):
-            return _parse_cloud(data, filename, ctx)
+            xyz = _parse_cloud(data, filename, ctx)
+            return xyz, ctx.colors
     except DiffRegError:
         raise
     except MemoryError:
@@ -390,6 +414,8 @@ def _finalize(
         if drop_nonfinite:
             dropped = int(n - np.count_nonzero(finite))
             out = np.ascontiguousarray(out[finite])
+            if ctx.colors is not None:
+                ctx.colors = np.ascontiguousarray(ctx.colors[finite])
         else:
             k = int(np.argmin(finite))
             raise ctx.bad(
@@ -686,6 +712,33 @@ def _ply_xyz_index(vertex: _PlyElement, ctx: _Ctx) -> list[int]:
     return out
 
 
+_PLY_COLOR_NAMES = (("red", "green", "blue"), ("r", "g", "b"), ("diffuse_red", "diffuse_green", "diffuse_blue"))
+
+
+def _ply_color_index(vertex: _PlyElement) -> list[int] | None:
+    """Indices of the vertex element's colour properties (scalar red, green, blue or an alias) or None."""
+    lowered = [p.name.lower() for p in vertex.props]
+    for names in _PLY_COLOR_NAMES:
+        if all(n in lowered for n in names):
+            idx = [lowered.index(n) for n in names]
+            if all(vertex.props[j].count_code is None for j in idx):
+                return idx
+    return None
+
+
+def _unit_colors(rgb: np.ndarray, code: str, ctx: _Ctx) -> np.ndarray:
+    """Raw colour columns (n, 3) of numpy type ``code`` -> float64 in [0, 1]; non-finite values are a 4xx."""
+    c = np.asarray(rgb, dtype=np.float64)
+    if code[0] in "iu":
+        c = c / float(np.iinfo(np.dtype(code)).max)
+    else:
+        if not np.isfinite(c).all():
+            raise ctx.bad("PLY vertex colours hold NaN or infinity")
+        if c.size and c.max() > 1.0:
+            c = c / 255.0
+    return np.clip(c, 0.0, 1.0)
+
+
 def _parse_ply(buf: bytes | bytearray, ctx: _Ctx) -> np.ndarray:
     fmt, elements, body_start, nlines = _ply_header(buf, ctx)
     vi = next((k for k, el in enumerate(elements) if el.name == "vertex"), None)
@@ -722,7 +775,16 @@ def _parse_ply(buf: bytes | bytearray, ctx: _Ctx) -> np.ndarray:
     xyz = np.empty((n, 3), dtype=np.float64)
     for c, j in enumerate(ixyz):
         xyz[:, c] = arr[vertex.props[j].name]
+    icol = _ply_color_index(vertex) if ctx.want_colors else None
+    if icol is not None:
+        cols = np.stack([arr[vertex.props[j].name] for j in icol], axis=1)
+        ctx.colors = _unit_colors(cols, _color_code(vertex, icol), ctx)
     return _finalize(xyz, ctx, where=lambda k: f"PLY vertex {k} (0-based)")
+
+
+def _color_code(vertex: _PlyElement, idx: list[int]) -> str:
+    """The numpy type of the colour properties (the first one's; mixed types are read by it)."""
+    return vertex.props[idx[0]].code
 
 
 def _ply_skip_binary(buf: bytes | bytearray, offset: int, el: _PlyElement, endian: str, ctx: _Ctx) -> int:
@@ -834,6 +896,9 @@ def _ply_ascii(
         return nlines + index(k) + 1
 
     arr = _parse_rows(rows, len(vertex.props), None, lineno, ctx)
+    icol = _ply_color_index(vertex) if ctx.want_colors else None
+    if icol is not None:
+        ctx.colors = _unit_colors(arr[:, icol], _color_code(vertex, icol), ctx)
     return _finalize(arr[:, ixyz], ctx, where=lambda k: f"PLY line {lineno(k)} (vertex {k})")
 
 

@@ -46,18 +46,29 @@ def voxel_downsample(points: NDArray[np.floating], voxel: float) -> NDArray[np.f
 
 def voxel_downsample_with_index(points: NDArray[np.floating], voxel: float) -> tuple[NDArray[np.floating], I64]:
     """As ``voxel_downsample``, plus the index of one input point inside each voxel: -> (m, 3), (m,) int64."""
+    out, first, _ = voxel_means(points, voxel)
+    return out, first
+
+
+def voxel_means(points: NDArray[np.floating], voxel: float, values: NDArray[np.floating] | None = None
+                ) -> tuple[NDArray[np.floating], I64, NDArray[np.floating] | None]:
+    """Voxel means of the points (m, 3) (same dtype), one input index per voxel (m,), and the voxel means of
+    per-point ``values`` (n, c) -> (m, c) float64 (None without values)."""
     if len(points) == 0:
-        return points, np.zeros(0, dtype=np.int64)
+        return points, np.zeros(0, dtype=np.int64), None if values is None else np.zeros((0, values.shape[1]))
     keys = np.floor(points / voxel).astype(np.int64)                       # (n, 3)
     keys -= keys.min(axis=0)
     dims = keys.max(axis=0) + 1
     flat = (keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2]      # (n,), unique per voxel
     _, first, inv, counts = np.unique(flat, return_index=True, return_inverse=True, return_counts=True)
-    out = np.zeros((len(counts), 3), dtype=np.float64)
-    for a in range(3):
-        out[:, a] = np.bincount(inv, weights=points[:, a], minlength=len(counts))
-    out /= counts[:, None]
-    return out.astype(points.dtype), first.astype(np.int64)
+
+    def means(cols: NDArray[np.floating]) -> F64:
+        out = np.stack([np.bincount(inv, weights=cols[:, a], minlength=len(counts)) for a in range(cols.shape[1])],
+                       axis=1)
+        return out / counts[:, None]
+
+    vals = None if values is None else means(np.asarray(values, dtype=np.float64))
+    return means(points).astype(points.dtype), first.astype(np.int64), vals
 
 
 def farthest_point_sample(points: F32, k: int) -> I64:
@@ -124,6 +135,7 @@ class CloudInputs:
     point_feats: F32     # (N, POINT_FEAT_DIM)
     normals_c: F32       # (N, 3) PCA normal of each superpoint's patch (sign: "ppf" any, "oriented" to the centre)
     points_f_index: I64 | None = None  # (n_f,) an input point inside each fine voxel (for reporting indices)
+    patch_colors: F32 | None = None    # (N, k, 3) RGB in [0, 1] of each patch neighbour (given colours only)
 
 
 def patch_features(points_c: F64, feat_points: F64, feat_normals: F64, feat_eig: F64,
@@ -190,11 +202,17 @@ def oriented_patch_features(points_c: F64, feat_points: F64, feat_normals: F64, 
     return patch.astype(np.float32), _point_features(ev_c, radius), z.astype(np.float32)
 
 
-def prepare_cloud(points: NDArray[np.floating], cfg: Mapping[str, Any]) -> CloudInputs:
-    """Raw (n, 3) points in metres (already re-centred) -> CloudInputs, using ``config["preprocess"]`` values."""
+def prepare_cloud(points: NDArray[np.floating], cfg: Mapping[str, Any],
+                  colors: NDArray[np.floating] | None = None) -> CloudInputs:
+    """Raw (n, 3) points in metres (already re-centred) -> CloudInputs, using ``config["preprocess"]`` values.
+
+    ``colors`` (n, 3) RGB in [0, 1]: averaged over the same voxels as the points (fine, then feature grid)
+    into ``patch_colors``, the colour of each superpoint's patch neighbours."""
     p = np.asarray(points, dtype=np.float64)
-    points_f, f_index = voxel_downsample_with_index(p, float(cfg["voxel_size"]))
-    feat = voxel_downsample(points_f, float(cfg["feature_voxel"]))
+    if colors is not None and np.shape(colors) != p.shape:
+        raise ValueError(f"colors must be (n, 3) like the points, got {np.shape(colors)} for {p.shape}")
+    points_f, f_index, col_f = voxel_means(p, float(cfg["voxel_size"]), colors)
+    feat, _, col_feat = voxel_means(points_f, float(cfg["feature_voxel"]), col_f)
     nk = int(cfg["normal_k"])
     nidx = knn_indices(feat, feat, nk)                                     # (n, nk)
     normals, evals = pca_frames(feat[nidx])
@@ -212,7 +230,8 @@ def prepare_cloud(points: NDArray[np.floating], cfg: Mapping[str, Any]) -> Cloud
         patch, point, n_c = patch_features(points_c, feat, normals, eig, pidx, float(cfg["patch_radius"]))
     else:
         raise ValueError(f"unknown preprocess.features {features!r}: one of {sorted(FEATURE_SETS)}")
-    return CloudInputs(points_f.astype(np.float32), points_c.astype(np.float32), patch, point, n_c, f_index)
+    pcol = None if col_feat is None else col_feat[pidx].astype(np.float32)   # (N, k, 3)
+    return CloudInputs(points_f.astype(np.float32), points_c.astype(np.float32), patch, point, n_c, f_index, pcol)
 
 
 def mutual_nn_matches(src_c: F64, ref_c: F64, radius: float) -> I64:

@@ -19,6 +19,19 @@ from tests.property import formats as F
 CORPUS = Path(__file__).resolve().parent / "corpus"
 
 
+def _rgb_ply(points: np.ndarray, ascii_: bool) -> bytes:
+    """A PLY of float x, y, z and uchar red, green, blue (the colour path of ``parse_cloud_colors``)."""
+    rgb = (np.arange(len(points) * 3).reshape(-1, 3) * 7 % 256).astype(np.uint8)
+    head = (f"ply\nformat {'ascii' if ascii_ else 'binary_little_endian'} 1.0\nelement vertex {len(points)}\n"
+            "property float x\nproperty float y\nproperty float z\nproperty uchar red\nproperty uchar green\n"
+            "property uchar blue\nend_header\n").encode()
+    if ascii_:
+        return head + "".join(f"{x} {y} {z} {r} {g} {b}\n" for (x, y, z), (r, g, b) in zip(points, rgb)).encode()
+    rec = np.zeros(len(points), np.dtype([("xyz", "<f4", 3), ("rgb", "u1", 3)]))
+    rec["xyz"], rec["rgb"] = points, rgb
+    return head + rec.tobytes()
+
+
 def seeds() -> dict[str, dict[str, bytes]]:
     rng = np.random.default_rng(7)
     pts = np.round(rng.normal(0, 2, (12, 3)), 3)
@@ -33,6 +46,8 @@ def seeds() -> dict[str, dict[str, bytes]]:
         "huge-count.ply": F.ply_bytes(p32[:3], count=10**12),
         "truncated.ply": F.ply_bytes(p32)[:-7],
         "int16.ply": F.ply_bytes(np.round(pts * 100), "binary_little_endian", "i2"),
+        "rgb.ply": _rgb_ply(p32, False),
+        "ascii-rgb.ply": _rgb_ply(pts[:5], True),
     }
     out["pcd"] = {
         "ascii.pcd": F.pcd_bytes(pts, "ascii"),

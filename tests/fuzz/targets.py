@@ -43,7 +43,7 @@ def _check(out: object) -> None:
 
 def make_target(name: str) -> Callable[[bytes], None]:
     from service.errors import DiffRegError
-    from service.pipeline.parse import parse_cloud, parse_points_json
+    from service.pipeline.parse import parse_cloud, parse_cloud_colors, parse_points_json
 
     if name == "json":
         def one_json(data: bytes) -> None:
@@ -68,12 +68,21 @@ def make_target(name: str) -> Callable[[bytes], None]:
                 return
             data = wrap(data[1:]) if data[0] & 1 else data[1:]
         try:
-            out = parse_cloud(data, filename, field="source", max_points=MAX_POINTS, min_points=MIN_POINTS,
-                              max_decompressed_bytes=DECOMPRESS_LIMIT)
+            if name == "ply":                     # the colour path too (parse_cloud is this without colours)
+                out, colors = parse_cloud_colors(data, filename, field="source", max_points=MAX_POINTS,
+                                                 min_points=MIN_POINTS, max_decompressed_bytes=DECOMPRESS_LIMIT)
+            else:
+                out = parse_cloud(data, filename, field="source", max_points=MAX_POINTS, min_points=MIN_POINTS,
+                                  max_decompressed_bytes=DECOMPRESS_LIMIT)
+                colors = None
         except DiffRegError as e:
             assert 400 <= e.status < 500 and e.detail, repr(e)
             return
         _check(out)
+        if colors is not None:
+            import numpy as np
+            assert colors.dtype == np.float64 and colors.shape == out.shape, (colors.dtype, colors.shape)
+            assert bool(np.isfinite(colors).all()) and colors.min() >= 0.0 and colors.max() <= 1.0
     return one
 
 
