@@ -60,7 +60,8 @@ def recall_bars(ax: Any, results: dict[str, Any]) -> None:
     methods = list(next(iter(results["splits"].values())))
     w = 0.8 / len(methods)
     for k, m in enumerate(methods):
-        vals = [results["splits"][s][m].get("recall", 0) * 100 for s in splits]
+        # a method a split did not measure (absent there) gets no bar, not a 0 % one
+        vals = [results["splits"][s].get(m, {}).get("recall", float("nan")) * 100 for s in splits]
         ax.bar(np.arange(len(splits)) + k * w, vals, w, label=m)
     ax.set_xticks(np.arange(len(splits)) + w * (len(methods) - 1) / 2, [s.replace("_", "\n") for s in splits],
                   fontsize=8)

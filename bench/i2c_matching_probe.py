@@ -10,11 +10,12 @@ in a random frame): the inlier ratio of the correspondences (GT patch point with
 its superpoint) and the registration recall (RMSE < 0.1 m over the cloud points) for several ways of turning
 the plan into a pose:
 
-    service          mutual maxima with plan mass >= 0.05, OpenCV EPnP + RANSAC (2,000 iterations, 8 px),
-                     Levenberg-Marquardt on the inliers (what the served route does)
-    mutual_all       the same without the mass threshold
-    rows_ap3p        every patch's best superpoint (one per patch), AP3P + RANSAC, 10,000 iterations
-    top2_ap3p        every patch's two best superpoints, AP3P + RANSAC, 10,000 iterations
+    mutual_0.05      mutual maxima with plan mass >= 0.05 (the training config's pose.min_confidence), OpenCV
+                     EPnP + RANSAC (2,000 iterations, 8 px at 160 wide), Levenberg-Marquardt on the inliers
+    mutual_all       the same without the mass threshold: what the served route does (its exports set
+                     pose.min_confidence = 0)
+    rows_ap3p        every patch's best superpoint (one per patch), AP3P + RANSAC, 10,000 iterations, then LM
+    top2_ap3p        every patch's two best superpoints, the same
 
 When every row is low, the matches are the limit, not the solver.
 """
@@ -33,7 +34,7 @@ sys.path.insert(0, str(ROOT))
 
 from bench.common import load_average, machine, pyplot, write_results  # noqa: E402
 
-VARIANTS = ("service", "mutual_all", "rows_ap3p", "top2_ap3p")
+VARIANTS = ("mutual_0.05", "mutual_all", "rows_ap3p", "top2_ap3p")
 
 
 def _mutual(plan: np.ndarray, min_conf: float) -> np.ndarray:
@@ -48,53 +49,31 @@ def _rows(plan: np.ndarray, per_row: int) -> np.ndarray:
     return np.stack([i, j.ravel(), plan[i, j.ravel()]], axis=1).astype(np.float64)
 
 
-def _pnp(pix: np.ndarray, pts: np.ndarray, K: np.ndarray, thr: float, iters: int, flag: int, seed: int
-         ) -> np.ndarray | None:
-    """OpenCV RANSAC with the given minimal solver, then LM on the inliers -> T_cloud_to_camera or None."""
-    import cv2
-    if len(pts) < 6:
-        return None
-    obj, img = pts.reshape(-1, 1, 3).astype(np.float64), pix.reshape(-1, 1, 2).astype(np.float64)
-    cv2.setRNGSeed(seed)
-    try:
-        ok, rv, tv, inl = cv2.solvePnPRansac(obj, img, K, None, iterationsCount=iters, reprojectionError=thr,
-                                             confidence=0.9999, flags=flag)
-    except cv2.error:
-        return None
-    if not ok or inl is None or len(inl) < 6:
-        return None
-    idx = inl.ravel()
-    try:
-        rv, tv = cv2.solvePnPRefineLM(obj[idx], img[idx], K, None, rv, tv)
-    except cv2.error:
-        pass
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = cv2.Rodrigues(rv)[0], tv.ravel()
-    return T
-
-
 def variants(thr: float) -> dict[str, Callable[[np.ndarray, Any, int], tuple[np.ndarray, np.ndarray | None]]]:
     """name -> f(plan, sample, seed) -> (correspondences (K, 3), pose or None)."""
-    import cv2
-
     from service.pipeline.image_to_cloud import solve_pnp
     from service.pipeline.images import Intrinsics
 
-    def service(plan: np.ndarray, s: Any, seed: int, min_conf: float = 0.05) -> tuple[np.ndarray, np.ndarray | None]:
+    def intrinsics(s: Any) -> Intrinsics:
+        return Intrinsics(float(s.K[0, 0]), float(s.K[1, 1]), float(s.K[0, 2]), float(s.K[1, 2]))
+
+    def mutual(plan: np.ndarray, s: Any, seed: int, min_conf: float = 0.05) -> tuple[np.ndarray, np.ndarray | None]:
         corr = _mutual(plan, min_conf)
         i, j = corr[:, 0].astype(int), corr[:, 1].astype(int)
-        k = Intrinsics(float(s.K[0, 0]), float(s.K[1, 1]), float(s.K[0, 2]), float(s.K[1, 2]))
-        T, _ = solve_pnp(s.img_pixels[i].astype(np.float64), s.cloud.points_c[j].astype(np.float64), k, thr, 2000, seed)
+        T, _ = solve_pnp(s.img_pixels[i].astype(np.float64), s.cloud.points_c[j].astype(np.float64), intrinsics(s),
+                         thr, 2000, seed)
         return corr, T
 
     def rows(per_row: int) -> Callable[[np.ndarray, Any, int], tuple[np.ndarray, np.ndarray | None]]:
         def run(plan: np.ndarray, s: Any, seed: int) -> tuple[np.ndarray, np.ndarray | None]:
             corr = _rows(plan, per_row)
             i, j = corr[:, 0].astype(int), corr[:, 1].astype(int)
-            return corr, _pnp(s.img_pixels[i], s.cloud.points_c[j], s.K, thr, 10000, cv2.SOLVEPNP_AP3P, seed)
+            T, _ = solve_pnp(s.img_pixels[i].astype(np.float64), s.cloud.points_c[j].astype(np.float64),
+                             intrinsics(s), thr, 10000, seed, solver="ap3p")
+            return corr, T
         return run
 
-    return {"service": service, "mutual_all": lambda p, s, seed: service(p, s, seed, 0.0),
+    return {"mutual_0.05": mutual, "mutual_all": lambda p, s, seed: mutual(p, s, seed, 0.0),
             "rows_ap3p": rows(1), "top2_ap3p": rows(2)}
 
 
@@ -167,7 +146,8 @@ def main() -> None:
                    "160x120, fixed random cloud frames",
         "criteria": "recall: RMSE < 0.1 m over the cloud points; inlier: GT patch point within matching.gt_radius "
                     "of its superpoint; S = 1",
-        "variants": {"service": "mutual max, mass >= 0.05, EPnP RANSAC 2000, 8 px", "mutual_all": "mutual max, any mass",
+        "variants": {"mutual_0.05": "mutual max, mass >= 0.05, EPnP RANSAC 2000, 8 px",
+                     "mutual_all": "mutual max, any mass (served)",
                      "rows_ap3p": "best superpoint per patch, AP3P RANSAC 10000", "top2_ap3p": "two best per patch"},
         "machine": machine(), "load_average_at_end": load_average(),
         "command": "python bench/i2c_matching_probe.py " + " ".join(sys.argv[1:])}}

@@ -401,7 +401,7 @@ def main() -> None:
             print(f"[{split} {i + 1}/{len(cases)}] {case['name']}  {msg}", flush=True)
             for key in ("image_png", "depth_png", "cloud_ply"):
                 del case[key]
-        results["splits"][split] = {m: summarise(rows) for m, rows in rows_by.items()}
+        results["splits"][split] = {m: summarise(rows) for m, rows in rows_by.items() if rows}   # skipped: none
         print(split, json.dumps(results["splits"][split], indent=1), flush=True)
 
     results["meta"] = {

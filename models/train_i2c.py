@@ -432,6 +432,9 @@ def main(argv: list[str] | None = None) -> None:
                          cfg.preprocess, args.cache / "i2c-val", workers=args.workers, desc="validation samples")
     train = I2CSampler(files)
     vs = I2CSampler(vfiles)
+    if cfg.fusion.cloud_color and any(x.get(0, None).cloud.patch_colors is None for x in (train, vs)):
+        raise SystemExit(f"--cloud-color: the sample cache under {args.cache} predates cloud colours; delete its "
+                         "i2c-train / i2c-val folders (they are rebuilt with colours)")
     vrng = np.random.default_rng(0)                # fixed random cloud frames, unjittered images
     val = [vs.get(i, vrng, jitter=False) for i in range(len(vs))]
 

@@ -177,10 +177,15 @@ def _cv2() -> Any:
     return cv2
 
 
-def solve_pnp(pixels: F64, points: F64, k: Intrinsics, threshold_px: float, iterations: int, seed: int
-              ) -> tuple[F64 | None, NDArray[np.bool_]]:
-    """PnP + RANSAC (cv2.solvePnPRansac, EPnP hypotheses), then Levenberg-Marquardt on the inliers:
-    pixels (n, 2), points (n, 3) -> (T_cloud_to_camera or None, inlier mask (n,))."""
+PNP_SOLVERS = ("epnp", "ap3p", "sqpnp")   # RANSAC's minimal solver in solve_pnp (the service uses epnp)
+
+
+def solve_pnp(pixels: F64, points: F64, k: Intrinsics, threshold_px: float, iterations: int, seed: int,
+              solver: str = "epnp") -> tuple[F64 | None, NDArray[np.bool_]]:
+    """PnP + RANSAC (cv2.solvePnPRansac, ``solver`` hypotheses: one of PNP_SOLVERS), then Levenberg-Marquardt
+    on the inliers: pixels (n, 2), points (n, 3) -> (T_cloud_to_camera or None, inlier mask (n,))."""
+    if solver not in PNP_SOLVERS:
+        raise ValueError(f"solver {solver!r}: one of {PNP_SOLVERS}")
     cv2 = _cv2()
     n = len(points)
     none = (None, np.zeros(n, dtype=bool))
@@ -193,7 +198,7 @@ def solve_pnp(pixels: F64, points: F64, k: Intrinsics, threshold_px: float, iter
     try:
         ok, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, kk, None, iterationsCount=int(iterations),
                                                  reprojectionError=float(threshold_px), confidence=0.9999,
-                                                 flags=cv2.SOLVEPNP_EPNP)
+                                                 flags=getattr(cv2, f"SOLVEPNP_{solver.upper()}"))
     except cv2.error as e:
         log.info(f"solvePnPRansac failed: {e}")
         return none

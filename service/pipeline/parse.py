@@ -32,7 +32,7 @@ import zipfile
 import zlib
 from dataclasses import dataclass
 from types import ModuleType
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 
@@ -153,33 +153,33 @@ def parse_cloud(
     Raises BadInput / UnsupportedFormat / TooLarge / TooFewPoints, and nothing else.
     ``max_decompressed_bytes`` caps the output of a gzip wrapper (default: ``default_decompress_limit``).
     """
-    return parse_cloud_colors(data, filename, max_points=max_points, min_points=min_points, field=field,
-                              max_decompressed_bytes=max_decompressed_bytes, colors=False)[0]
+    return _parse_guarded(data, filename, _make_ctx(field, max_points, min_points, max_decompressed_bytes))
 
 
-def parse_cloud_colors(
-    data: bytes,
-    filename: str | None = None,
-    *,
-    max_points: int = DEFAULT_MAX_POINTS,
-    min_points: int = 3,
-    field: str = "cloud",
-    max_decompressed_bytes: int | None = None,
-    colors: bool = True,
-) -> tuple[np.ndarray, np.ndarray | None]:
-    """As ``parse_cloud``, plus the points' colours: -> (xyz (N, 3), RGB (N, 3) float64 in [0, 1] or None).
+def parse_cloud_colors(data: bytes, filename: str | None = None, *, colors: bool = True,
+                       **limits: Any) -> tuple[np.ndarray, np.ndarray | None]:
+    """As ``parse_cloud`` (the same keyword options), plus the points' colours: -> (xyz (N, 3), RGB (N, 3)
+    float64 in [0, 1] or None).
 
     Colours are read from PLY vertex properties red / green / blue (also r / g / b, diffuse_red ...):
     integer types scaled by their maximum (uchar: 255, ushort: 65535), float types taken as given when
-    within [0, 1], else as 0-255. Other formats, or a PLY without them, give None.
+    within [0, 1], else as 0-255. Other formats, a PLY without them, or ``colors=False`` give None.
     """
-    ctx = _make_ctx(field, max_points, min_points, max_decompressed_bytes)
+    extra = set(limits) - {"max_points", "min_points", "field", "max_decompressed_bytes"}
+    if extra:
+        raise TypeError(f"parse_cloud_colors: unexpected keyword(s) {sorted(extra)}")
+    ctx = _make_ctx(limits.get("field", "cloud"), limits.get("max_points", DEFAULT_MAX_POINTS),
+                    limits.get("min_points", 3), limits.get("max_decompressed_bytes"))
     ctx.want_colors = bool(colors)
+    return _parse_guarded(data, filename, ctx), ctx.colors
+
+
+def _parse_guarded(data: object, filename: str | None, ctx: _Ctx) -> np.ndarray:
+    """``_parse_cloud`` under the parser contract: DiffRegError 4xx or the points, nothing else escapes."""
     try:
         # casts of signalling NaNs / out-of-range values would warn; they are caught as non-finite instead
         with np.errstate(invalid="ignore", over="ignore"):
-            xyz = _parse_cloud(data, filename, ctx)
-            return xyz, ctx.colors
+            return _parse_cloud(data, filename, ctx)
     except DiffRegError:
         raise
     except MemoryError:

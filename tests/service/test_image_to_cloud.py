@@ -83,17 +83,20 @@ def test_mutual_max_keeps_entries_that_win_row_and_column():
     assert mutual_max(plan, 0.5)[:, :2].tolist() == [[0, 0]]
 
 
-def test_solve_pnp_recovers_a_pose_despite_outliers(rng):
+@pytest.mark.parametrize("solver", ["epnp", "ap3p", "sqpnp"])
+def test_solve_pnp_recovers_a_pose_despite_outliers(rng, solver):
     pytest.importorskip("cv2")
     t = make_transform(random_rigid(rng, 0.0)[:3, :3], np.array([0.2, -0.1, 0.3]))
     cam = rng.uniform([-1.5, -1, 1.5], [1.5, 1, 4], (120, 3))
     cloud = (cam - t[:3, 3]) @ t[:3, :3]
     uv, _ = project(np.eye(4), K160, cam)
     uv[:40] = rng.uniform([0, 0], [160, 120], (40, 2))                 # a third are wrong matches
-    est, inl = solve_pnp(uv, cloud, K160, 2.0, 1000, seed=0)
+    est, inl = solve_pnp(uv, cloud, K160, 2.0, 1000, seed=0, solver=solver)
     assert est is not None and inl[40:].all() and inl[:40].mean() < 0.2
     np.testing.assert_allclose(est, t, atol=1e-5)
     assert solve_pnp(uv[:5], cloud[:5], K160, 2.0, 100, 0)[0] is None  # under 6 correspondences: no pose
+    with pytest.raises(ValueError, match="one of"):
+        solve_pnp(uv, cloud, K160, 2.0, 10, 0, solver="p3p-typo")
 
 
 def test_intrinsics_scaling_keeps_pixel_centres():
