@@ -37,11 +37,6 @@ from bench.common import load_average, machine, pyplot, write_results  # noqa: E
 VARIANTS = ("mutual_0.05", "mutual_all", "rows_ap3p", "top2_ap3p")
 
 
-def _mutual(plan: np.ndarray, min_conf: float) -> np.ndarray:
-    from service.pipeline.image_to_cloud import mutual_max
-    return mutual_max(plan, min_conf)
-
-
 def _rows(plan: np.ndarray, per_row: int) -> np.ndarray:
     """The ``per_row`` best superpoints of every patch -> (K, 3) [patch, superpoint, mass]."""
     j = np.argsort(-plan, axis=1)[:, :per_row]
@@ -51,14 +46,14 @@ def _rows(plan: np.ndarray, per_row: int) -> np.ndarray:
 
 def variants(thr: float) -> dict[str, Callable[[np.ndarray, Any, int], tuple[np.ndarray, np.ndarray | None]]]:
     """name -> f(plan, sample, seed) -> (correspondences (K, 3), pose or None)."""
-    from service.pipeline.image_to_cloud import solve_pnp
+    from service.pipeline.image_to_cloud import mutual_max, solve_pnp
     from service.pipeline.images import Intrinsics
 
     def intrinsics(s: Any) -> Intrinsics:
         return Intrinsics(float(s.K[0, 0]), float(s.K[1, 1]), float(s.K[0, 2]), float(s.K[1, 2]))
 
     def mutual(plan: np.ndarray, s: Any, seed: int, min_conf: float = 0.05) -> tuple[np.ndarray, np.ndarray | None]:
-        corr = _mutual(plan, min_conf)
+        corr = mutual_max(plan, min_conf)
         i, j = corr[:, 0].astype(int), corr[:, 1].astype(int)
         T, _ = solve_pnp(s.img_pixels[i].astype(np.float64), s.cloud.points_c[j].astype(np.float64), intrinsics(s),
                          thr, 2000, seed)

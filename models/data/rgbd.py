@@ -89,6 +89,7 @@ from models.data.synthetic import (
     make_scene,
     render_depth,
 )
+from service.pipeline.preprocess import voxel_means
 
 __all__ = [
     "TRAIN_SEEDS",
@@ -826,18 +827,6 @@ def _cloud_views(scene: Scene, rng: np.random.Generator, query: _ViewParams, q_d
 # --------------------------------------------------------------------------------------
 
 
-def _voxel_mean(points: np.ndarray, values: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
-    """Mean point (k, 3) and mean value (k, c) per occupied voxel, voxels in lexicographic order."""
-    cells = np.floor(points / voxel).astype(np.int64)
-    cells -= cells.min(axis=0)
-    flat = np.ravel_multi_index(tuple(cells.T), tuple(cells.max(axis=0) + 1))
-    _, group, size = np.unique(flat, return_inverse=True, return_counts=True)
-    data = np.concatenate([points, values], axis=1)
-    sums = np.stack([np.bincount(group.reshape(-1), weights=col, minlength=len(size)) for col in data.T], axis=1)
-    means = sums / size[:, None]
-    return means[:, :3], means[:, 3:]
-
-
 def _fuse_cloud(scene: Scene, look: SceneLook, cam: CameraModel, rays: np.ndarray, poses: list[np.ndarray],
                 seed: int) -> tuple[np.ndarray, np.ndarray]:
     """Noisy coloured depth frames fused into the first pose's frame, 1 cm voxel means -> (n, 3), (n, 3) uint8."""
@@ -852,7 +841,7 @@ def _fuse_cloud(scene: Scene, look: SceneLook, cam: CameraModel, rays: np.ndarra
         cols.append(image[ok].astype(np.float64))
     if not any(len(p) for p in pts):
         return np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
-    cloud, color = _voxel_mean(np.concatenate(pts), np.concatenate(cols), VOXEL_SIZE)
+    cloud, _, color = voxel_means(np.concatenate(pts), VOXEL_SIZE, np.concatenate(cols))
     return cloud, np.clip(np.round(color), 0, 255).astype(np.uint8)
 
 

@@ -32,7 +32,7 @@ import zipfile
 import zlib
 from dataclasses import dataclass
 from types import ModuleType
-from typing import Any, Callable
+from typing import Callable
 
 import numpy as np
 
@@ -156,20 +156,23 @@ def parse_cloud(
     return _parse_guarded(data, filename, _make_ctx(field, max_points, min_points, max_decompressed_bytes))
 
 
-def parse_cloud_colors(data: bytes, filename: str | None = None, *, colors: bool = True,
-                       **limits: Any) -> tuple[np.ndarray, np.ndarray | None]:
-    """As ``parse_cloud`` (the same keyword options), plus the points' colours: -> (xyz (N, 3), RGB (N, 3)
-    float64 in [0, 1] or None).
+def parse_cloud_colors(
+    data: bytes,
+    filename: str | None = None,
+    *,
+    max_points: int = DEFAULT_MAX_POINTS,
+    min_points: int = 3,
+    field: str = "cloud",
+    max_decompressed_bytes: int | None = None,
+    colors: bool = True,
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """As ``parse_cloud``, plus the points' colours: -> (xyz (N, 3), RGB (N, 3) float64 in [0, 1] or None).
 
     Colours are read from PLY vertex properties red / green / blue (also r / g / b, diffuse_red ...):
     integer types scaled by their maximum (uchar: 255, ushort: 65535), float types taken as given when
     within [0, 1], else as 0-255. Other formats, a PLY without them, or ``colors=False`` give None.
     """
-    extra = set(limits) - {"max_points", "min_points", "field", "max_decompressed_bytes"}
-    if extra:
-        raise TypeError(f"parse_cloud_colors: unexpected keyword(s) {sorted(extra)}")
-    ctx = _make_ctx(limits.get("field", "cloud"), limits.get("max_points", DEFAULT_MAX_POINTS),
-                    limits.get("min_points", 3), limits.get("max_decompressed_bytes"))
+    ctx = _make_ctx(field, max_points, min_points, max_decompressed_bytes)
     ctx.want_colors = bool(colors)
     return _parse_guarded(data, filename, ctx), ctx.colors
 
@@ -726,6 +729,15 @@ def _ply_color_index(vertex: _PlyElement) -> list[int] | None:
     return None
 
 
+def _read_ply_colors(vertex: _PlyElement, column: Callable[[int], np.ndarray], ctx: _Ctx) -> None:
+    """When colours are wanted and the vertex element has them: ``ctx.colors`` = the columns ``column(j)`` of
+    the colour properties as float64 RGB in [0, 1] (the first property's type decides the scale)."""
+    icol = _ply_color_index(vertex) if ctx.want_colors else None
+    if icol is not None:
+        cols = np.stack([column(j) for j in icol], axis=1)
+        ctx.colors = _unit_colors(cols, vertex.props[icol[0]].code, ctx)
+
+
 def _unit_colors(rgb: np.ndarray, code: str, ctx: _Ctx) -> np.ndarray:
     """Raw colour columns (n, 3) of numpy type ``code`` -> float64 in [0, 1]; non-finite values are a 4xx."""
     c = np.asarray(rgb, dtype=np.float64)
@@ -775,16 +787,8 @@ def _parse_ply(buf: bytes | bytearray, ctx: _Ctx) -> np.ndarray:
     xyz = np.empty((n, 3), dtype=np.float64)
     for c, j in enumerate(ixyz):
         xyz[:, c] = arr[vertex.props[j].name]
-    icol = _ply_color_index(vertex) if ctx.want_colors else None
-    if icol is not None:
-        cols = np.stack([arr[vertex.props[j].name] for j in icol], axis=1)
-        ctx.colors = _unit_colors(cols, _color_code(vertex, icol), ctx)
+    _read_ply_colors(vertex, lambda j: arr[vertex.props[j].name], ctx)
     return _finalize(xyz, ctx, where=lambda k: f"PLY vertex {k} (0-based)")
-
-
-def _color_code(vertex: _PlyElement, idx: list[int]) -> str:
-    """The numpy type of the colour properties (the first one's; mixed types are read by it)."""
-    return vertex.props[idx[0]].code
 
 
 def _ply_skip_binary(buf: bytes | bytearray, offset: int, el: _PlyElement, endian: str, ctx: _Ctx) -> int:
@@ -896,9 +900,7 @@ def _ply_ascii(
         return nlines + index(k) + 1
 
     arr = _parse_rows(rows, len(vertex.props), None, lineno, ctx)
-    icol = _ply_color_index(vertex) if ctx.want_colors else None
-    if icol is not None:
-        ctx.colors = _unit_colors(arr[:, icol], _color_code(vertex, icol), ctx)
+    _read_ply_colors(vertex, lambda j: arr[:, j], ctx)
     return _finalize(arr[:, ixyz], ctx, where=lambda k: f"PLY line {lineno(k)} (vertex {k})")
 
 
