@@ -1,6 +1,7 @@
 """Request and response models (the OpenAPI document is generated from these)."""
 from __future__ import annotations
 
+import math
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -214,6 +215,17 @@ class NonRigidResponse(BaseModel):
     request_id: str
 
 
+class PhotometricRefinement(BaseModel):
+    kept: bool = Field(..., description="whether the refined pose is the answer (it lowered the photometric cost "
+                       "and still sees at least half the cloud points the PnP pose saw)")
+    cost_before: float | None = Field(None, description="mean Huber cost per visible cloud point and colour channel, "
+                               "image at the finest level, after a per-channel gain and offset fit; PnP pose")
+    cost_after: float | None = Field(None, description="the same for the refined pose")
+    visible_points: int = Field(..., description="cloud points the refined pose sees (z-buffered, sub-sampled)")
+    moved: float = Field(..., description="how far the refinement moved the camera centre, in the cloud's units")
+    turned_deg: float = Field(..., description="how far it turned the camera")
+
+
 class ImageToCloudResponse(BaseModel):
     mode: str = Field("image_to_cloud", description="the mode that answered")
     transformation: list[list[float]] = Field(..., description="4x4 T_cloud_to_camera: p_cam = R p_cloud + t "
@@ -226,6 +238,8 @@ class ImageToCloudResponse(BaseModel):
     depth_scale_correction: float | None = Field(None, description="route depth: the factor the predicted depth "
                                                  "was scaled by to fit the cloud (1 = the network's metric scale "
                                                  "was right)")
+    photometric_refinement: PhotometricRefinement | None = Field(
+        None, description="route matching with a coloured cloud: the photometric refinement of the PnP pose")
     registered: bool = Field(..., description="false when no pose was found (RGB only: PnP had < 6 inliers); the "
                              "transformation is then the identity")
     correspondences: list[tuple[float, float, int, float, float]] = Field(
@@ -326,6 +340,9 @@ def image_to_cloud_response(result: "ImageToCloudResult", request_id: str,
         transformation=result.transformation.tolist(), used_depth=result.used_depth, registered=result.registered,
         route=result.route, depth_scale_correction=None if result.depth_scale_correction is None
         else round(result.depth_scale_correction, 6),
+        photometric_refinement=None if result.photometric_refinement is None else {
+            k: (round(float(v), 6) if isinstance(v, float) else v) for k, v in result.photometric_refinement.items()
+            if not (isinstance(v, float) and not math.isfinite(v))},
         correspondences=rows, num_correspondences=len(rows), num_inliers=result.num_inliers,
         inlier_threshold_px=round(result.inlier_threshold_px, 3),
         reprojection_error_px=None if result.reprojection_error_px is None else round(result.reprojection_error_px, 3),

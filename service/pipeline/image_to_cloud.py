@@ -22,8 +22,11 @@ RGB only, route "matching" (the learned image-to-cloud model, variant "i2c", DIF
 
     image -> resized to about the model's training pixel count (K scaled with it) -> backbone.onnx once
           (image patches + cloud superpoints) -> DDIM loop with denoiser.onnx over the P x M matching matrix
-          (x_T ~ the variant's noise) -> mutual-max patch <-> superpoint correspondences
-          -> cv2.solvePnPRansac, then Levenberg-Marquardt refinement on its inliers
+          (x_T ~ the variant's noise) -> the plan x0 (P, M)
+          -> pose.method "plan" (default, ``plan_pnp``): AP3P hypotheses from every patch's two heaviest
+             superpoints, the most-supported few refined and scored by the whole plan, the winner
+             re-associated and refined; correspondences: each patch's superpoint under that pose
+          -> pose.method "ransac": mutual-max correspondences -> cv2.solvePnPRansac (EPnP) + Levenberg-Marquardt
 
 Both paths report the same things: correspondences as rows [u, v, cloud index, confidence, reprojection
 error (px)] in the uploaded image's pixels and the uploaded cloud's indices, ``num_inliers`` (rows whose
@@ -51,6 +54,8 @@ from service.pipeline.sampler import sample
 from service.pipeline.images import Intrinsics
 from service.pipeline.manifest import ModelManifest
 from service.pipeline.mono_depth import MonoDepthModel
+from service.pipeline.photometric import PHOTOMETRIC_DEFAULTS, keep_refined, refine_photometric
+from service.pipeline.plan_pnp import PLAN_PNP_DEFAULTS, plan_pnp
 from service.pipeline.pose import fitness_rmse, make_transform, rigid_inverse, scale_icp
 from service.pipeline.preprocess import voxel_downsample
 from service.pipeline.preprocess import CloudInputs
@@ -63,7 +68,13 @@ MAX_DEPTH_POINTS = 100_000     # back-projected depth pixels handed to the rigid
 DEPTH_INVALID = (0, 65535)     # 0: no return; 65535: saturated / invalid in 7-Scenes and many Kinect dumps
 VISIBILITY_FRAME_VOXEL = 0.05  # m: the depth frame's subsample that finds its least-constrained direction
 INLIER_PX_PER_WIDTH = 0.05     # RGB-D inlier gate: 5 % of the image width (32 px at 640; one 8-px patch at 160)
-PNP_DEFAULTS = {"min_confidence": 0.05, "reprojection_px": 8.0, "ransac_iterations": 2000, "refine_iterations": 10}
+# pose.method "plan": P3P hypotheses verified by the whole plan (plan_pnp, the default since i2c 0.2.0 is served
+# with it); "ransac": the plan's mutual maxima through OpenCV's EPnP RANSAC (the route's first pose solver)
+# photometric: with a coloured cloud, refine the pose so that the cloud's colours land on their pixels
+# (service.pipeline.photometric; kept only where it lowers the photometric cost)
+PNP_DEFAULTS = {"method": "plan", "min_confidence": 0.05, "reprojection_px": 8.0, "ransac_iterations": 2000,
+                "refine_iterations": 10, **PLAN_PNP_DEFAULTS, "photometric": True, **PHOTOMETRIC_DEFAULTS}
+PNP_METHODS = ("plan", "ransac")
 BACKBONE_INPUTS = ("image", "img_pixels", "cloud_patch_feats", "cloud_point_feats", "cloud_points_c",
                    "cloud_normals_c")                                    # export/export_i2c.py's graph contract
 COLOR_INPUT = "cloud_patch_colors"   # and a colour model's (fusion.cloud_color) extra backbone input
@@ -235,6 +246,7 @@ class ImageToCloudResult:
     model: dict[str, str]                # the model that answered (rigid for RGB-D, i2c / depth for RGB only)
     route: str = "rgbd"                  # rgbd | depth (lifted RGB only) | matching (2-D / 3-D matches + PnP)
     depth_scale_correction: float | None = None   # route depth: factor applied to the predicted depth
+    photometric_refinement: dict[str, Any] | None = None   # route matching with colours: what the refinement did
     visibility_shift_m: float | None = None  # RGB-D: how far the depth-frame check moved the camera (0: kept)
     fitness: float | None = None         # RGB-D: of the depth cloud on the cloud (rigid mode's semantics)
     inlier_rmse: float | None = None
@@ -301,6 +313,8 @@ class I2CModel:
             raise ModelContractError(f"i2c manifest: unknown matching.noise {noise!r}")
         self.noise = NOISE_KINDS[noise]
         self.pose_cfg = {**PNP_DEFAULTS, **self.config.get("pose", {})}
+        if self.pose_cfg["method"] not in PNP_METHODS:
+            raise ModelContractError(f"i2c manifest: pose.method {self.pose_cfg['method']!r}, not one of {PNP_METHODS}")
 
     @classmethod
     def load(cls, model_dir: Path | str, threads: int = 2) -> "I2CModel":
@@ -561,31 +575,53 @@ class ImageToCloudPipeline:
         thr = float(cfg["reprojection_px"]) / sx                           # one training-size patch, in our pixels
         pix_full = np.stack([(pix_small[:, 0] + 0.5) / sx - 0.5, (pix_small[:, 1] + 0.5) / sy - 0.5], 1)
         sp = ci.points_c.astype(np.float64)                                # centred cloud frame
-        best: tuple[int, F64 | None, F64] = (-1, None, np.zeros((0, 3)))
+        best: tuple[float, F64 | None, F64] = (-1.0, None, np.zeros((0, 3)))
+        cv2 = _cv2() if cfg["method"] == "plan" else None
         for kk, plan in enumerate(plans):
             tick("pose", kk, k_hyp)
-            corr = mutual_max(plan, float(cfg["min_confidence"]))
-            i, j = corr[:, 0].astype(np.int64), corr[:, 1].astype(np.int64)
-            t_c, mask = solve_pnp(pix_full[i], sp[j], k, thr, int(cfg["ransac_iterations"]), seed + kk)
-            score = int(mask.sum()) if t_c is not None else 0
+            if cv2 is not None:                                            # method "plan"
+                pp = plan_pnp(plan, pix_full, sp, k.matrix(), thr, seed + kk, cv2,
+                              **{key: cfg[key] for key in PLAN_PNP_DEFAULTS})
+                t_c, corr, score = pp.transformation, pp.correspondences, pp.score
+                if t_c is None:
+                    corr = mutual_max(plan, float(cfg["min_confidence"]))
+            else:                                                          # method "ransac" (or no OpenCV)
+                corr = mutual_max(plan, float(cfg["min_confidence"]))
+                i, j = corr[:, 0].astype(np.int64), corr[:, 1].astype(np.int64)
+                t_c, mask = solve_pnp(pix_full[i], sp[j], k, thr, int(cfg["ransac_iterations"]), seed + kk)
+                score = float(mask.sum())
+            score = score if t_c is not None else 0.0
             if score > best[0]:
                 best = (score, t_c, corr)
         _, t_c, corr = best
         registered = t_c is not None
+        photo: dict[str, Any] | None = None
+        cv2p = _cv2() if registered and colors is not None and cfg["photometric"] else None
+        if cv2p is not None:
+            t1 = time.perf_counter()
+            pr = refine_photometric(t_c, image.astype(np.float32) / 255.0, k.matrix(), cloud - c,
+                                    np.asarray(colors, np.float64), cv2p, seed=seed,
+                                    **{key: cfg[key] for key in PHOTOMETRIC_DEFAULTS})
+            kept = keep_refined(pr)
+            if kept:
+                t_c = pr.transformation
+            photo = {"kept": kept, "cost_before": pr.cost_before, "cost_after": pr.cost_after,
+                     "visible_points": pr.visible, "moved": pr.moved_m, "turned_deg": pr.turned_deg}
+            ms["photometric"] = round((time.perf_counter() - t1) * 1000.0, 2)
         t_c2cam = t_c @ make_transform(np.eye(3), -c) if t_c is not None else np.eye(4)   # un-centre the cloud
         cloud_idx = _input_index(ci, corr[:, 1], cKDTree(ci.points_f))     # superpoint -> an uploaded point
         rows, n_in, med = _finish(t_c2cam, k, pix_full[corr[:, 0].astype(np.int64)], cloud_idx, corr[:, 2],
                                   cloud, thr)
         if not registered:
             n_in, med = 0, None
-        ms["pose"] = round((time.perf_counter() - t0) * 1000.0, 2)
+        ms["pose"] = round((time.perf_counter() - t0) * 1000.0 - ms.get("photometric", 0.0), 2)
         ms["total"] = round(sum(ms.values()), 2)
         return ImageToCloudResult(
             transformation=t_c2cam, used_depth=False, registered=registered, correspondences=rows,
             num_inliers=n_in, inlier_threshold_px=thr, reprojection_error_px=med, num_steps=steps, seed=seed,
             num_superpoints={"patches": len(pix_small), "cloud": len(ci.points_c)}, num_depth_points=0,
             image_size=(w, h), intrinsics=k, model=_model_ref(m.manifest),
-            status=None if registered else "failed", timings_ms=ms, route="matching")
+            status=None if registered else "failed", timings_ms=ms, route="matching", photometric_refinement=photo)
 
     def info(self) -> dict[str, Any]:
         """What /models and /readyz say about the mode."""

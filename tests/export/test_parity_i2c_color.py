@@ -110,6 +110,9 @@ def test_http_colour_model_takes_a_coloured_ply(client, sample) -> None:
     assert r.status_code == 200, r.text
     body = r.json()
     assert body["route"] == "matching" and body["model"]["version"] == "0.0.1" and body["used_depth"] is False
+    if body["registered"]:                     # a coloured cloud: the pose went through the photometric refinement
+        p = body["photometric_refinement"]
+        assert {"kept", "visible_points", "moved", "turned_deg"} <= set(p) and isinstance(p["kept"], bool)
 
 
 def test_http_colour_model_refuses_a_cloud_without_colours(client, sample) -> None:

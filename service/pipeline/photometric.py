@@ -1,0 +1,210 @@
+"""Photometric refinement of a camera pose against a coloured cloud (RGB only, route "matching").
+
+The matching route's pose comes from patch <-> superpoint matches at the model's 160 x 120 input: a superpoint
+centre stands for the patch centre, so the pose is only as fine as those (an 8-pixel patch, superpoints some
+10 cm apart). When the cloud has colours, the image itself can finish the job: move the camera so that the
+cloud's points, projected into the image, land on pixels of their own colour (direct image alignment, as in
+photometric visual odometry, here with a 3-D map instead of a second image).
+
+    cost(T) = sum over visible points i, channels c of  rho( I_c(pi(T X_i)) - (a_c * colour_ic + b_c) )
+
+* rho: Huber; (a_c, b_c): a per-channel gain and offset fitted by least squares at every iteration (the cloud
+  was captured under another exposure and white balance);
+* visible: in front of the camera, inside the image, and not behind another cloud point at the same pixel
+  (a z-buffer at the level's resolution);
+* Gauss-Newton with Levenberg-Marquardt damping on a left perturbation of T, coarse to fine over an image
+  pyramid (blurred, so that a pose a few pixels off still sees the slope towards the right one).
+
+A step is kept only where it lowers the cost; the result says how far the pose moved and what the cost did,
+and the caller decides whether to keep it. Pure NumPy (+ OpenCV for the pyramid and Rodrigues).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+F64 = NDArray[np.float64]
+
+# levels: the pyramid's widths in pixels, coarse to fine (never above the image's own); 160 is the i2c model's
+# input, where the pose was found. Coarser starts (80 px) and more iterations were tried on 20 development views:
+# no more poses converged, and wrong ones wandered further (see docs/findings.md)
+PHOTOMETRIC_DEFAULTS = {"photometric_widths": [160, 320], "photometric_iterations": 12, "photometric_points": 30000,
+                        "photometric_huber": 0.1}
+
+
+@dataclass
+class PhotometricResult:
+    transformation: F64          # (4, 4) refined T_cloud_to_camera (the input where nothing improved)
+    cost_before: float           # mean robust cost per visible point and channel, at the finest level
+    cost_after: float
+    visible: int                 # visible points at the finest level, final pose
+    visible_before: int          # the same for the input pose
+    moved_m: float               # how far the camera centre moved
+    turned_deg: float            # how far it turned
+
+
+def _bilinear(img: NDArray[np.float32], u: F64, v: F64) -> NDArray[np.float64]:
+    """img (h, w, c) at float pixel positions (inside [0, w-1] x [0, h-1]) -> (n, c)."""
+    h, w = img.shape[:2]
+    u0 = np.clip(np.floor(u).astype(np.int64), 0, w - 2)
+    v0 = np.clip(np.floor(v).astype(np.int64), 0, h - 2)
+    du, dv = (u - u0)[:, None], (v - v0)[:, None]
+    a, b = img[v0, u0], img[v0, u0 + 1]
+    c, d = img[v0 + 1, u0], img[v0 + 1, u0 + 1]
+    return (a * (1 - du) + b * du) * (1 - dv) + (c * (1 - du) + d * du) * dv
+
+
+def _visible(pc: F64, k: F64, w: int, h: int) -> tuple[NDArray[np.bool_], F64, F64]:
+    """Camera-frame points -> (visible mask, u, v): in front, inside the image (one pixel margin), and the
+    nearest at their pixel (within 3 % + 2 cm of it)."""
+    z = pc[:, 2]
+    front = z > 1e-3
+    zz = np.where(front, z, 1.0)
+    u = k[0, 0] * pc[:, 0] / zz + k[0, 2]
+    v = k[1, 1] * pc[:, 1] / zz + k[1, 2]
+    inside = front & (u >= 0.5) & (u <= w - 1.5) & (v >= 0.5) & (v <= h - 1.5)
+    idx = np.flatnonzero(inside)
+    if len(idx) == 0:
+        return inside, u, v
+    pix = np.round(v[idx]).astype(np.int64) * w + np.round(u[idx]).astype(np.int64)
+    zbuf = np.full(w * h, np.inf)
+    np.minimum.at(zbuf, pix, z[idx])
+    vis = np.zeros(len(z), bool)
+    vis[idx] = z[idx] <= zbuf[pix] * 1.03 + 0.02
+    return vis, u, v
+
+
+def _affine(obs: F64, col: F64) -> tuple[F64, F64]:
+    """Per channel, a and b minimising |obs - (a col + b)|^2 -> (3,), (3,); a kept in [0.25, 4]."""
+    cm, om = col.mean(0), obs.mean(0)
+    var = ((col - cm) ** 2).mean(0)
+    a = np.where(var > 1e-6, ((col - cm) * (obs - om)).mean(0) / np.maximum(var, 1e-6), 1.0)
+    a = np.clip(a, 0.25, 4.0)
+    return a, om - a * cm
+
+
+def _huber(r: F64, delta: float) -> tuple[F64, F64]:
+    """Robust cost and IRLS weight of residuals r."""
+    ar = np.abs(r)
+    cost = np.where(ar <= delta, 0.5 * r * r, delta * (ar - 0.5 * delta))
+    return cost, np.where(ar <= delta, 1.0, delta / np.maximum(ar, 1e-12))
+
+
+def _level(image01: NDArray[np.float32], width: int, cv2: Any) -> NDArray[np.float32]:
+    """The image at ``width`` pixels (area average; never enlarged), aspect kept, blurred by one pixel."""
+    h, w = image01.shape[:2]
+    if width < w:
+        image01 = cv2.resize(image01, (max(8, int(width)), max(8, int(round(h * width / w)))),
+                             interpolation=cv2.INTER_AREA)
+    return cv2.GaussianBlur(image01, (0, 0), 1.0)
+
+
+def _cost(t: F64, pts: F64, col: F64, img: NDArray[np.float32], k: F64, huber: float,
+          fixed: bool = False) -> tuple[float, int]:
+    """Mean robust cost per point and channel -> (cost, points used). ``fixed``: over all the given points
+    (those that leave the image cost an outlier's 1.5 huber^2 each), so that a step cannot lower the cost by
+    looking away; else over the points visible under t (z-buffered)."""
+    pc = pts @ t[:3, :3].T + t[:3, 3]
+    h, w = img.shape[:2]
+    if fixed:
+        z = pc[:, 2]
+        zz = np.where(z > 1e-3, z, 1.0)
+        u, v = k[0, 0] * pc[:, 0] / zz + k[0, 2], k[1, 1] * pc[:, 1] / zz + k[1, 2]
+        vis = (z > 1e-3) & (u >= 0.5) & (u <= w - 1.5) & (v >= 0.5) & (v <= h - 1.5)
+    else:
+        vis, u, v = _visible(pc, k, w, h)
+    if vis.sum() < 50:
+        return np.inf, int(vis.sum())
+    obs = _bilinear(img, u[vis], v[vis])
+    a, b = _affine(obs, col[vis])
+    c, _ = _huber(obs - (a * col[vis] + b), huber)
+    total = c.sum() + (len(pts) - vis.sum()) * 3 * 1.5 * huber * huber if fixed else c.sum()
+    return float(total / (3 * (len(pts) if fixed else vis.sum()))), int(vis.sum())
+
+
+def refine_photometric(t_cloud_to_camera: F64, image01: NDArray[np.float32], k: F64, points: F64, colors: F64,
+                       cv2: Any, photometric_widths: list[int] = (160, 320), photometric_iterations: int = 12,
+                       photometric_points: int = 30000, photometric_huber: float = 0.1, seed: int = 0
+                       ) -> PhotometricResult:
+    """Refine T_cloud_to_camera so that the cloud's colours agree with the image (see the module doc).
+
+    image01 (H, W, 3) float RGB in [0, 1] at the intrinsics k (3, 3); points (n, 3) and colors (n, 3) in [0, 1]
+    (subsampled to ``photometric_points``)."""
+    t0 = np.asarray(t_cloud_to_camera, np.float64)
+    pts, col = np.asarray(points, np.float64), np.asarray(colors, np.float64)
+    if len(pts) > photometric_points:
+        keep = np.random.default_rng(seed).choice(len(pts), int(photometric_points), replace=False)
+        pts, col = pts[keep], col[keep]
+    img_full = np.ascontiguousarray(image01, np.float32)
+    t = t0.copy()
+    levels = [int(f) for f in photometric_widths] or [img_full.shape[1]]
+    before = after = np.inf
+    n_vis = n_before = 0
+    step = np.zeros(6)
+    for li, f in enumerate(levels):
+        img = _level(img_full, f, cv2)
+        sx, sy = img.shape[1] / img_full.shape[1], img.shape[0] / img_full.shape[0]
+        kl = np.array([[k[0, 0] * sx, 0, (k[0, 2] + 0.5) * sx - 0.5], [0, k[1, 1] * sy, (k[1, 2] + 0.5) * sy - 0.5],
+                       [0, 0, 1.0]])
+        gy, gx = np.gradient(img, axis=(0, 1))
+        if li == len(levels) - 1:
+            before, n_before = _cost(t0, pts, col, img, kl, photometric_huber)
+        lam = 1e-3
+        for _ in range(int(photometric_iterations)):
+            pc = pts @ t[:3, :3].T + t[:3, 3]
+            vis, u, v = _visible(pc, kl, img.shape[1], img.shape[0])
+            if vis.sum() < 50:
+                break
+            X, uu, vv, c = pc[vis], u[vis], v[vis], col[vis]
+            obs = _bilinear(img, uu, vv)
+            a, b = _affine(obs, c)
+            r = obs - (a * c + b)                                             # (m, 3)
+            _, wgt = _huber(r, photometric_huber)
+            gu, gv = _bilinear(gx, uu, vv), _bilinear(gy, uu, vv)             # (m, 3) per channel
+            z = X[:, 2:3]
+            fx, fy = kl[0, 0], kl[1, 1]
+            # d r / d (v, w) for X' = X + w x X + v: a_vec = grad I . d pi / d X (per channel), J = [a_vec, X x a_vec]
+            ax, ay = gu * fx / z, gv * fy / z
+            az = -(gu * fx * X[:, 0:1] + gv * fy * X[:, 1:2]) / (z * z)
+            av = np.stack([ax, ay, az], -1)                                    # (m, 3 ch, 3)
+            aw = np.cross(X[:, None, :], av)                                   # (m, 3 ch, 3)
+            J = np.concatenate([av, aw], -1).reshape(-1, 6)
+            cost, _ = _cost(t, X_w := pts[vis], c, img, kl, photometric_huber, fixed=True)
+            rr, ww = r.reshape(-1), wgt.reshape(-1)
+            H = (J * ww[:, None]).T @ J
+            g = (J * ww[:, None]).T @ rr
+            improved = False
+            for _ in range(6):
+                try:
+                    step = -np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-9), g)
+                except np.linalg.LinAlgError:
+                    break
+                rd, _ = cv2.Rodrigues(step[3:].reshape(3, 1))
+                tn = np.eye(4)
+                tn[:3, :3] = rd @ t[:3, :3]
+                tn[:3, 3] = rd @ t[:3, 3] + step[:3]
+                cn, _ = _cost(tn, X_w, c, img, kl, photometric_huber, fixed=True)
+                if cn < cost:
+                    t, cost, lam, improved = tn, cn, max(lam / 3.0, 1e-6), True
+                    break
+                lam *= 10.0
+            if not improved or np.abs(step).max() < 1e-5:
+                break
+        if li == len(levels) - 1:
+            after, n_vis = _cost(t, pts, col, img, kl, photometric_huber)
+    dr = t[:3, :3] @ t0[:3, :3].T
+    ang = float(np.degrees(np.arccos(np.clip((np.trace(dr) - 1.0) / 2.0, -1.0, 1.0))))
+    c_old = -t0[:3, :3].T @ t0[:3, 3]
+    c_new = -t[:3, :3].T @ t[:3, 3]
+    return PhotometricResult(t, float(before), float(after), int(n_vis), int(n_before),
+                             float(np.linalg.norm(c_new - c_old)), ang)
+
+
+def keep_refined(r: PhotometricResult, min_visible_share: float = 0.5) -> bool:
+    """Whether to take the refined pose: a lower cost at the finest level, while still seeing at least
+    ``min_visible_share`` of the points the input pose saw (a pose can lower a mean cost by looking away)."""
+    return bool(np.isfinite(r.cost_after) and r.cost_after < r.cost_before
+                and r.visible >= min_visible_share * r.visible_before)

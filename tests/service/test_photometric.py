@@ -1,0 +1,90 @@
+"""NumPy units: photometric refinement of a camera pose against a coloured cloud (service.pipeline.photometric)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from service.pipeline.photometric import PhotometricResult, keep_refined, refine_photometric
+from service.pipeline.pose import make_transform
+
+cv2 = pytest.importorskip("cv2")
+
+K = np.array([[300.0, 0, 159.5], [0, 300.0, 119.5], [0, 0, 1]])
+W, H = 320, 240
+
+
+def texture(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """A smooth colour pattern on the wall plane (metres) -> (..., 3) in [0, 1]."""
+    return np.stack([0.5 + 0.4 * np.sin(4.0 * x) * np.cos(3.0 * y), 0.5 + 0.4 * np.cos(5.0 * x + 1.0),
+                     0.5 + 0.4 * np.sin(3.5 * y + 0.5)], -1)
+
+
+def wall_scene(rng: np.random.Generator, textured: bool = True):
+    """A wall z = 2 m in the camera frame, rendered exactly (ray-plane), and its cloud with colours under a
+    different exposure (gain 0.8, offset 0.05), in a cloud frame moved by a random rigid motion."""
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    x, y = (u - K[0, 2]) / K[0, 0] * 2.0, (v - K[1, 2]) / K[1, 1] * 2.0
+    img = texture(x, y) if textured else np.full((H, W, 3), 0.6)
+    pw = np.stack([rng.uniform(-2, 2, 40000), rng.uniform(-1.5, 1.5, 40000), np.full(40000, 2.0)], 1)
+    col = (texture(pw[:, 0], pw[:, 1]) if textured else np.full((40000, 3), 0.6)) * 0.8 + 0.05
+    a = rng.normal(size=3)
+    r, _ = cv2.Rodrigues(a / np.linalg.norm(a) * 0.7)
+    gt = make_transform(r, np.array([0.3, -0.2, 0.5]))                  # cloud frame -> camera
+    cloud = (pw - gt[:3, 3]) @ gt[:3, :3]
+    return img.astype(np.float32), cloud, col, gt
+
+
+def perturb(t: np.ndarray, deg: float, metres: float) -> np.ndarray:
+    r, _ = cv2.Rodrigues(np.array([[0.3], [1.0], [0.2]]) / np.linalg.norm([0.3, 1.0, 0.2]) * np.radians(deg))
+    out = t.copy()
+    out[:3, :3] = r @ t[:3, :3]
+    out[:3, 3] = r @ t[:3, 3] + np.array([metres, -metres / 2, metres / 3])
+    return out
+
+
+def err(t: np.ndarray, gt: np.ndarray, cloud: np.ndarray) -> float:
+    d = (cloud @ t[:3, :3].T + t[:3, 3]) - (cloud @ gt[:3, :3].T + gt[:3, 3])
+    return float(np.sqrt((d ** 2).sum(1).mean()))
+
+
+def test_refinement_pulls_a_nearby_pose_onto_the_texture(rng):
+    img, cloud, col, gt = wall_scene(rng)
+    start = perturb(gt, 1.5, 0.04)
+    r = refine_photometric(start, img, K, cloud, col, cv2, photometric_widths=[160, 320])
+    assert err(start, gt, cloud) > 0.05
+    assert err(r.transformation, gt, cloud) < 0.2 * err(start, gt, cloud)
+    assert r.cost_after < r.cost_before and keep_refined(r)
+    assert r.moved_m > 0.01 and r.turned_deg > 0.5 and r.visible > 1000
+    again = refine_photometric(start, img, K, cloud, col, cv2, photometric_widths=[160, 320])
+    np.testing.assert_array_equal(again.transformation, r.transformation)
+
+
+def test_the_true_pose_stays_put(rng):
+    img, cloud, col, gt = wall_scene(rng)
+    r = refine_photometric(gt, img, K, cloud, col, cv2)
+    assert err(r.transformation, gt, cloud) < 5e-3
+
+
+def test_a_blank_wall_gives_nothing_to_refine(rng):
+    """No texture: no gradient, no step that lowers the cost; the pose is kept where it was."""
+    img, cloud, col, gt = wall_scene(rng, textured=False)
+    start = perturb(gt, 1.5, 0.04)
+    r = refine_photometric(start, img, K, cloud, col, cv2)
+    assert err(r.transformation, start, cloud) < 1e-3 and not keep_refined(r)
+
+
+def test_a_pose_that_sees_nothing_is_returned_unchanged(rng):
+    img, cloud, col, gt = wall_scene(rng)
+    away = gt.copy()
+    away[:3, 3] += [0, 0, -10.0]                                        # the wall is behind the camera
+    r = refine_photometric(away, img, K, cloud, col, cv2)
+    np.testing.assert_array_equal(r.transformation, away)
+    assert not np.isfinite(r.cost_before) and not keep_refined(r) and r.visible == 0
+
+
+def test_keep_refined_needs_a_lower_cost_and_most_of_the_view():
+    t = np.eye(4)
+    assert keep_refined(PhotometricResult(t, 0.01, 0.005, 900, 1000, 0.1, 1.0))
+    assert not keep_refined(PhotometricResult(t, 0.01, 0.012, 900, 1000, 0.1, 1.0))     # worse
+    assert not keep_refined(PhotometricResult(t, 0.01, 0.001, 400, 1000, 0.1, 1.0))     # looked away
+    assert not keep_refined(PhotometricResult(t, np.inf, np.inf, 0, 0, 0.0, 0.0))

@@ -1,0 +1,164 @@
+"""NumPy units: the RGB-only pose from a soft 2-D / 3-D plan (service.pipeline.plan_pnp)."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from service.pipeline.image_to_cloud import project, reprojection_errors
+from service.pipeline.plan_pnp import (candidates, draw_triples, inlier_mask, plan_pnp, plan_support,
+                                       reprojection_many)
+from service.pipeline.pose import make_transform
+from tests.conftest import random_rigid
+from tests.service.test_image_to_cloud import GOLDEN_I2C, K160
+
+cv2 = pytest.importorskip("cv2")
+
+
+def scene(rng: np.random.Generator, n_patch: int = 120, n_sp: int = 200, right: float = 0.2,
+          decoy: float = 0.4) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Superpoints (M, 3) in the cloud frame, a true pose, patch pixels (P, 2) and a plan (P, M) where only
+    ``right`` of the patches put their heaviest mass on their true superpoint; the others put it on a random
+    one, and ``decoy`` of the mass of every right patch sits on a wrong superpoint too."""
+    t = make_transform(random_rigid(rng, 0.0)[:3, :3], np.array([0.2, -0.1, 0.3]))
+    cam = rng.uniform([-1.5, -1, 1.5], [1.5, 1, 4], (n_sp, 3))
+    sp = (cam - t[:3, 3]) @ t[:3, :3]
+    uv, _ = project(np.eye(4), K160, cam)
+    owner = rng.choice(n_sp, n_patch, replace=False)                      # patch p sees superpoint owner[p]
+    pix = uv[owner] + rng.normal(0, 0.5, (n_patch, 2))
+    plan = rng.uniform(0, 0.01, (n_patch, n_sp))
+    good = rng.random(n_patch) < right
+    for p in range(n_patch):
+        wrong = int(rng.integers(n_sp))
+        if good[p]:
+            plan[p, owner[p]] = 0.5
+            plan[p, wrong] = decoy
+        else:
+            plan[p, wrong] = 0.6
+            plan[p, owner[p]] = 0.05                                     # a little mass on the truth
+    return sp, t, pix, plan, good
+
+
+def test_candidates_are_patch_major_and_heaviest_first():
+    plan = np.array([[0.1, 0.7, 0.2], [0.5, 0.0, 0.4]])
+    c = candidates(plan, 2)
+    np.testing.assert_array_equal(c[:, :2], [[0, 1], [0, 2], [1, 0], [1, 2]])
+    np.testing.assert_allclose(c[:, 2], [0.7, 0.2, 0.5, 0.4])
+    assert candidates(plan, 99).shape == (6, 3)                           # capped at the superpoints
+
+
+def test_triples_take_three_patches_and_follow_the_weights(rng):
+    patch = np.repeat(np.arange(50), 2)
+    w = np.zeros(100)
+    w[:20] = 1.0                                                          # only the first ten patches weigh
+    t = draw_triples(patch, w, 500, rng)
+    assert len(t) == 500 and (t < 20).all()
+    pa = patch[t]
+    assert ((pa[:, 0] != pa[:, 1]) & (pa[:, 1] != pa[:, 2]) & (pa[:, 0] != pa[:, 2])).all()
+    assert draw_triples(np.zeros(10, np.int64), np.ones(10), 5, rng).shape == (0, 3)   # one patch: none
+    assert len(draw_triples(patch, np.zeros(100), 5, rng)) == 5          # no weight at all: uniform
+
+
+def test_inlier_mask_matches_the_reprojection_errors(rng):
+    sp, t, pix, _, _ = scene(rng)
+    rs = np.stack([t[:3, :3], random_rigid(rng, 0.0)[:3, :3], t[:3, :3]])
+    ts = np.stack([t[:3, 3], t[:3, 3], t[:3, 3] + [0, 0, -10.0]])        # the third: everything behind
+    pts, px = sp[:60], rng.uniform([0, 0], [160, 120], (60, 2))
+    e = reprojection_many(rs, ts, pts, px, K160.matrix())
+    for h in range(2):
+        np.testing.assert_allclose(e[h], reprojection_errors(make_transform(rs[h], ts[h]), K160, pts, px),
+                                   rtol=1e-9)
+    assert np.isinf(e[2]).all()
+    m = inlier_mask(rs, ts, pts, px, K160.matrix(), 20.0)
+    near = np.abs(e - 20.0) > 1e-3                                        # float32 may differ on the edge
+    np.testing.assert_array_equal(m[near], (e < 20.0)[near])
+    assert not m[2].any()
+
+
+def test_plan_support_prefers_the_true_pose(rng):
+    sp, t, pix, plan, _ = scene(rng)
+    off = t.copy()
+    off[:3, 3] += [0.05, 0.0, 0.0]
+    rs, ts = np.stack([t[:3, :3], off[:3, :3]]), np.stack([t[:3, 3], off[:3, 3]])
+    s, best = plan_support(rs, ts, plan, pix, sp, K160.matrix(), 4, 2.0)
+    assert s[0] > 2 * s[1]
+    assert best.shape == (2, len(pix))
+    # under the true pose most patches are associated with a superpoint that projects onto them
+    e = reprojection_errors(t, K160, sp[best[0]], pix)
+    assert (e < 4.0).mean() > 0.5
+
+
+def test_plan_pnp_finds_the_pose_where_the_heaviest_matches_are_mostly_wrong(rng):
+    """A fifth of the patches right, each with a decoy; RANSAC on the mutual maxima has ~10 % inliers."""
+    sp, t, pix, plan, good = scene(rng, right=0.2)
+    r = plan_pnp(plan, pix, sp, K160.matrix(), 4.0, seed=3, cv2=cv2, hypotheses=3000)
+    assert r.transformation is not None and r.num_hypotheses > 3000
+    np.testing.assert_allclose(r.transformation, t, atol=1e-2)              # 0.5 px pixel noise
+    assert r.correspondences.shape == (len(pix), 3) and r.score > 0
+    # the association under the pose finds the true superpoint even for patches whose heaviest was wrong
+    e = reprojection_errors(t, K160, sp[r.correspondences[:, 1].astype(int)], pix)
+    assert (e[~good] < 4.0).mean() > 0.5
+    again = plan_pnp(plan, pix, sp, K160.matrix(), 4.0, seed=3, cv2=cv2, hypotheses=3000)
+    np.testing.assert_array_equal(again.transformation, r.transformation)   # same seed, same answer
+
+
+@pytest.mark.parametrize("shape", [(2, 50), (50, 2), (0, 10)])
+def test_plan_pnp_without_enough_patches_or_superpoints_gives_no_pose(rng, shape):
+    plan = rng.random(shape)
+    pix = rng.uniform(0, 100, (shape[0], 2))
+    sp = rng.uniform(-1, 1, (shape[1], 3)) + [0, 0, 3]
+    r = plan_pnp(plan, pix, sp, K160.matrix(), 4.0, 0, cv2)
+    assert r.transformation is None and r.score == 0.0 and r.correspondences.shape == (0, 3)
+
+
+def test_plan_pnp_on_noise_finds_no_pose_with_a_high_inlier_bar(rng):
+    plan = rng.random((40, 60))
+    pix = rng.uniform([0, 0], [160, 120], (40, 2))
+    sp = rng.uniform(-1, 1, (60, 3)) + [0, 0, 3]
+    assert plan_pnp(plan, pix, sp, K160.matrix(), 1.0, 0, cv2, hypotheses=500, min_inliers=20).transformation is None
+
+
+def test_an_unknown_pose_method_is_refused_at_load(monkeypatch):
+    """(The manifest's config is sealed into the graphs, so a bad method is set through the defaults here.)"""
+    from service.errors import ModelContractError
+    from service.pipeline import image_to_cloud
+    assert "method" not in json.loads((GOLDEN_I2C / "manifest.json").read_text())["config"].get("pose", {})
+    monkeypatch.setitem(image_to_cloud.PNP_DEFAULTS, "method", "magic")
+    with pytest.raises(ModelContractError, match="pose.method"):
+        image_to_cloud.I2CModel.load(GOLDEN_I2C, 1)
+
+
+# ------------------------------------------------------------------------------------- trained i2c, end to end
+
+TRAINED_I2C = GOLDEN_I2C.parents[2] / "artifacts" / "diffreg-i2c-0.2.0"
+
+
+@pytest.fixture(scope="module")
+def dev_view():
+    """A development view (training range, never trained on: the i2c model saw seeds < 3,000) where the
+    served route registers: the plan's pose is ~7 cm off, the photometric refinement brings it under 1 cm."""
+    from models.data.rgbd import make_rgbd_sample
+    return make_rgbd_sample(99_207, 640, 480)
+
+
+@pytest.mark.skipif(not (TRAINED_I2C / "manifest.json").is_file(), reason="trained i2c model not in artifacts/")
+@pytest.mark.parametrize("photometric", [True, False])
+def test_trained_i2c_registers_a_development_view_from_rgb_only(dev_view, photometric, monkeypatch):
+    from service.pipeline.image_to_cloud import I2CModel, ImageToCloudPipeline
+    from service.pipeline.images import Intrinsics
+    s = dev_view
+    m = I2CModel.load(TRAINED_I2C, 2)
+    m.pose_cfg["photometric"] = photometric
+    pipe = ImageToCloudPipeline(None, m)                                  # route matching needs no rigid model
+    k = Intrinsics(float(s.K[0, 0]), float(s.K[1, 1]), float(s.K[0, 2]), float(s.K[1, 2]))
+    r = pipe._rgb(s.image, s.cloud, k, None, 0, 1, lambda *a: None, s.cloud_colors.astype(np.float64) / 255.0)
+    d = (s.cloud @ r.transformation[:3, :3].T + r.transformation[:3, 3]) - \
+        (s.cloud @ s.T_cloud_to_camera[:3, :3].T + s.T_cloud_to_camera[:3, 3])
+    rmse = float(np.sqrt((d ** 2).sum(1).mean()))
+    assert r.registered and r.route == "matching"
+    if photometric:
+        assert r.photometric_refinement is not None and r.photometric_refinement["kept"]
+        assert rmse < 0.02 and "photometric" in r.timings_ms
+    else:
+        assert r.photometric_refinement is None and 0.02 < rmse < 0.2   # the plan's pose alone: close, coarse
