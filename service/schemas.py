@@ -221,6 +221,9 @@ class PhotometricRefinement(BaseModel):
     cost_before: float | None = Field(None, description="mean Huber cost per visible cloud point and colour channel, "
                                "image at the finest level, after a per-channel gain and offset fit; PnP pose")
     cost_after: float | None = Field(None, description="the same for the refined pose")
+    explained: float | None = Field(None, description="share of the image's colour variation at the visible cloud "
+                                    "points that the cloud's colours explain under the refined pose (R^2, 1 = all; "
+                                    "absent when the refinement was not kept); a right pose explains most of it")
     visible_points: int = Field(..., description="cloud points the refined pose sees (z-buffered, sub-sampled)")
     moved: float = Field(..., description="how far the refinement moved the camera centre, in the cloud's units")
     turned_deg: float = Field(..., description="how far it turned the camera")

@@ -285,6 +285,19 @@ def _finish(t: F64, k: Intrinsics, pixels: F64, cloud_idx: NDArray[np.int64], co
     return rows, int(inl.sum()), float(np.median(err[inl])) if inl.any() else None
 
 
+@dataclass
+class MatchingPlans:
+    """Route matching's plans and what they refer to."""
+
+    plans: list[NDArray[np.float32]]     # (P, M) final x0 of each DDIM chain
+    num_steps: int
+    cloud_inputs: CloudInputs            # of the re-centred cloud
+    centre: F64                          # (3,) what was subtracted from the uploaded cloud
+    pixels_small: NDArray[np.float32]    # (P, 2) patch centres at the model's input size
+    pixels: F64                          # (P, 2) the same in the uploaded image's pixels
+    threshold_px: float                  # pose.reprojection_px in the uploaded image's pixels
+
+
 # ------------------------------------------------------------------------------------------------- i2c model
 
 class I2CModel:
@@ -544,18 +557,16 @@ class ImageToCloudPipeline:
                                      tick, escalate_to, ms, t0, m)
 
     # ---------------------------------------------------------------------------------------------- RGB only
-    def _rgb(self, image: NDArray[np.uint8], cloud: F64, k: Intrinsics, num_steps: int | None, seed: int,
-             num_hypotheses: int, tick: Progress, colors: NDArray[np.floating] | None = None) -> ImageToCloudResult:
+    def matching_plans(self, image: NDArray[np.uint8], cloud: F64, colors: NDArray[np.floating] | None,
+                       num_steps: int | None, seed: int, num_hypotheses: int, tick: Progress,
+                       ms: dict[str, float]) -> "MatchingPlans":
+        """Route matching up to its plans: the cloud re-centred and prepared, the image resized to the model's
+        input, the backbone once and ``num_hypotheses`` DDIM chains (timings into ``ms``)."""
         from PIL import Image
 
         m = self.i2c
         assert m is not None
-        if m.needs_color and colors is None:
-            raise BadInput("cloud: the RGB-only model of this server (route matching) matches colours, and this "
-                           "cloud has none: send a PLY with red, green and blue vertex properties, or the depth "
-                           "map too", field="cloud")
         h, w = image.shape[:2]
-        ms: dict[str, float] = {}
         tick("preprocess", 0, 1)
         t0 = time.perf_counter()
         c = cloud.mean(0)                                                  # re-centre before float32 work
@@ -566,14 +577,30 @@ class ImageToCloudPipeline:
         sx, sy = iw / w, ih / h
         pix_small = patch_grid(iw, ih, m.stride)
         ms["preprocess"] = round((time.perf_counter() - t0) * 1000.0, 2)
-        k_hyp = max(1, int(num_hypotheses))
-        plans, steps, t_ms = m.plans(small.astype(np.float32) / 255.0, pix_small, ci, num_steps, seed, k_hyp, tick)
+        plans, steps, t_ms = m.plans(small.astype(np.float32) / 255.0, pix_small, ci, num_steps, seed,
+                                     num_hypotheses, tick)
         ms.update(t_ms)
+        pix_full = np.stack([(pix_small[:, 0] + 0.5) / sx - 0.5, (pix_small[:, 1] + 0.5) / sy - 0.5], 1)
+        thr = float(m.pose_cfg["reprojection_px"]) / sx                   # one training-size patch, in our pixels
+        return MatchingPlans(plans, steps, ci, c, pix_small, pix_full, thr)
+
+    def _rgb(self, image: NDArray[np.uint8], cloud: F64, k: Intrinsics, num_steps: int | None, seed: int,
+             num_hypotheses: int, tick: Progress, colors: NDArray[np.floating] | None = None) -> ImageToCloudResult:
+        m = self.i2c
+        assert m is not None
+        if m.needs_color and colors is None:
+            raise BadInput("cloud: the RGB-only model of this server (route matching) matches colours, and this "
+                           "cloud has none: send a PLY with red, green and blue vertex properties, or the depth "
+                           "map too", field="cloud")
+        h, w = image.shape[:2]
+        ms: dict[str, float] = {}
+        k_hyp = max(1, int(num_hypotheses))
+        mp = self.matching_plans(image, cloud, colors, num_steps, seed, k_hyp, tick, ms)
+        plans, steps, ci, c, pix_small, pix_full, thr = (mp.plans, mp.num_steps, mp.cloud_inputs, mp.centre,
+                                                         mp.pixels_small, mp.pixels, mp.threshold_px)
         tick("pose", 0, k_hyp)
         t0 = time.perf_counter()
         cfg = m.pose_cfg
-        thr = float(cfg["reprojection_px"]) / sx                           # one training-size patch, in our pixels
-        pix_full = np.stack([(pix_small[:, 0] + 0.5) / sx - 0.5, (pix_small[:, 1] + 0.5) / sy - 0.5], 1)
         sp = ci.points_c.astype(np.float64)                                # centred cloud frame
         best: tuple[float, F64 | None, F64] = (-1.0, None, np.zeros((0, 3)))
         cv2 = _cv2() if cfg["method"] == "plan" else None
@@ -606,7 +633,8 @@ class ImageToCloudPipeline:
             if kept:
                 t_c = pr.transformation
             photo = {"kept": kept, "cost_before": pr.cost_before, "cost_after": pr.cost_after,
-                     "visible_points": pr.visible, "moved": pr.moved_m, "turned_deg": pr.turned_deg}
+                     "explained": pr.explained if kept else None, "visible_points": pr.visible,
+                     "moved": pr.moved_m, "turned_deg": pr.turned_deg}
             ms["photometric"] = round((time.perf_counter() - t1) * 1000.0, 2)
         t_c2cam = t_c @ make_transform(np.eye(3), -c) if t_c is not None else np.eye(4)   # un-centre the cloud
         cloud_idx = _input_index(ci, corr[:, 1], cKDTree(ci.points_f))     # superpoint -> an uploaded point

@@ -30,8 +30,9 @@ F64 = NDArray[np.float64]
 
 # levels: the pyramid's widths in pixels, coarse to fine (never above the image's own); 160 is the i2c model's
 # input, where the pose was found. Coarser starts (80 px) and more iterations were tried on 20 development views:
-# no more poses converged, and wrong ones wandered further (see docs/findings.md)
-PHOTOMETRIC_DEFAULTS = {"photometric_widths": [160, 320], "photometric_iterations": 12, "photometric_points": 30000,
+# no more poses converged, and wrong ones wandered further (see docs/findings.md). 15,000 points: the same 10 of
+# 20 development views converge as with 30,000 or 10,000, in half the time of 30,000
+PHOTOMETRIC_DEFAULTS = {"photometric_widths": [160, 320], "photometric_iterations": 12, "photometric_points": 15000,
                         "photometric_huber": 0.1}
 
 
@@ -42,6 +43,8 @@ class PhotometricResult:
     cost_after: float
     visible: int                 # visible points at the finest level, final pose
     visible_before: int          # the same for the input pose
+    explained: float             # 1 - residual / total sum of squares of the image colours at the visible points,
+                                 # finest level, final pose (after the gain / offset fit); -inf when nothing is seen
     moved_m: float               # how far the camera centre moved
     turned_deg: float            # how far it turned
 
@@ -102,6 +105,18 @@ def _level(image01: NDArray[np.float32], width: int, cv2: Any) -> NDArray[np.flo
     return cv2.GaussianBlur(image01, (0, 0), 1.0)
 
 
+def _explained(t: F64, pts: F64, col: F64, img: NDArray[np.float32], k: F64) -> float:
+    """How much of the image's colour variation at the visible points the cloud's colours explain (R^2)."""
+    pc = pts @ t[:3, :3].T + t[:3, 3]
+    vis, u, v = _visible(pc, k, img.shape[1], img.shape[0])
+    if vis.sum() < 50:
+        return -np.inf
+    obs = _bilinear(img, u[vis], v[vis])
+    a, b = _affine(obs, col[vis])
+    sst = float(((obs - obs.mean(0)) ** 2).sum())
+    return 1.0 - float(((obs - (a * col[vis] + b)) ** 2).sum()) / max(sst, 1e-12)
+
+
 def _cost(t: F64, pts: F64, col: F64, img: NDArray[np.float32], k: F64, huber: float,
           fixed: bool = False) -> tuple[float, int]:
     """Mean robust cost per point and channel -> (cost, points used). ``fixed``: over all the given points
@@ -127,7 +142,7 @@ def _cost(t: F64, pts: F64, col: F64, img: NDArray[np.float32], k: F64, huber: f
 
 def refine_photometric(t_cloud_to_camera: F64, image01: NDArray[np.float32], k: F64, points: F64, colors: F64,
                        cv2: Any, photometric_widths: list[int] = (160, 320), photometric_iterations: int = 12,
-                       photometric_points: int = 30000, photometric_huber: float = 0.1, seed: int = 0
+                       photometric_points: int = 15000, photometric_huber: float = 0.1, seed: int = 0
                        ) -> PhotometricResult:
     """Refine T_cloud_to_camera so that the cloud's colours agree with the image (see the module doc).
 
@@ -143,6 +158,7 @@ def refine_photometric(t_cloud_to_camera: F64, image01: NDArray[np.float32], k: 
     levels = [int(f) for f in photometric_widths] or [img_full.shape[1]]
     before = after = np.inf
     n_vis = n_before = 0
+    explained = -np.inf
     step = np.zeros(6)
     for li, f in enumerate(levels):
         img = _level(img_full, f, cv2)
@@ -150,6 +166,7 @@ def refine_photometric(t_cloud_to_camera: F64, image01: NDArray[np.float32], k: 
         kl = np.array([[k[0, 0] * sx, 0, (k[0, 2] + 0.5) * sx - 0.5], [0, k[1, 1] * sy, (k[1, 2] + 0.5) * sy - 0.5],
                        [0, 0, 1.0]])
         gy, gx = np.gradient(img, axis=(0, 1))
+        stack = np.ascontiguousarray(np.concatenate([img, gx, gy], axis=2))    # one gather for colour + slopes
         if li == len(levels) - 1:
             before, n_before = _cost(t0, pts, col, img, kl, photometric_huber)
         lam = 1e-3
@@ -159,11 +176,11 @@ def refine_photometric(t_cloud_to_camera: F64, image01: NDArray[np.float32], k: 
             if vis.sum() < 50:
                 break
             X, uu, vv, c = pc[vis], u[vis], v[vis], col[vis]
-            obs = _bilinear(img, uu, vv)
+            sampled = _bilinear(stack, uu, vv)
+            obs, gu, gv = sampled[:, :3], sampled[:, 3:6], sampled[:, 6:]      # (m, 3) each, per channel
             a, b = _affine(obs, c)
             r = obs - (a * c + b)                                             # (m, 3)
             _, wgt = _huber(r, photometric_huber)
-            gu, gv = _bilinear(gx, uu, vv), _bilinear(gy, uu, vv)             # (m, 3) per channel
             z = X[:, 2:3]
             fx, fy = kl[0, 0], kl[1, 1]
             # d r / d (v, w) for X' = X + w x X + v: a_vec = grad I . d pi / d X (per channel), J = [a_vec, X x a_vec]
@@ -195,11 +212,12 @@ def refine_photometric(t_cloud_to_camera: F64, image01: NDArray[np.float32], k: 
                 break
         if li == len(levels) - 1:
             after, n_vis = _cost(t, pts, col, img, kl, photometric_huber)
+            explained = _explained(t, pts, col, img, kl)
     dr = t[:3, :3] @ t0[:3, :3].T
     ang = float(np.degrees(np.arccos(np.clip((np.trace(dr) - 1.0) / 2.0, -1.0, 1.0))))
     c_old = -t0[:3, :3].T @ t0[:3, 3]
     c_new = -t[:3, :3].T @ t[:3, 3]
-    return PhotometricResult(t, float(before), float(after), int(n_vis), int(n_before),
+    return PhotometricResult(t, float(before), float(after), int(n_vis), int(n_before), float(explained),
                              float(np.linalg.norm(c_new - c_old)), ang)
 
 

@@ -43,7 +43,8 @@ class PlanPose:
     correspondences: F64              # (K, 3) [patch, superpoint, mass]: one per patch, the pose's association
     score: float                      # the plan's support of the pose (0 without one)
     num_hypotheses: int               # poses solved
-    refined: F64 | None = None        # (keep, 4, 4) the refined hypotheses that were scored (for probes)
+    refined: F64 | None = None        # (keep, 4, 4) the refined hypotheses that were scored
+    refined_scores: F64 | None = None  # (keep,) their plan support
 
 
 def candidates(plan: NDArray[np.floating], per_row: int) -> F64:
@@ -199,4 +200,4 @@ def plan_pnp(plan: NDArray[np.floating], pixels: F64, points: F64, kk: F64, thre
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = r, t
     corr = np.stack([np.arange(plan.shape[0]), assoc, plan[np.arange(plan.shape[0]), assoc]], 1).astype(np.float64)
-    return PlanPose(T, corr, score, n_hyp, refined)
+    return PlanPose(T, corr, score, n_hyp, refined, scores)

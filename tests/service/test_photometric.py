@@ -55,6 +55,7 @@ def test_refinement_pulls_a_nearby_pose_onto_the_texture(rng):
     assert err(r.transformation, gt, cloud) < 0.2 * err(start, gt, cloud)
     assert r.cost_after < r.cost_before and keep_refined(r)
     assert r.moved_m > 0.01 and r.turned_deg > 0.5 and r.visible > 1000
+    assert r.explained > 0.9                                           # the texture explains the image
     again = refine_photometric(start, img, K, cloud, col, cv2, photometric_widths=[160, 320])
     np.testing.assert_array_equal(again.transformation, r.transformation)
 
@@ -84,7 +85,7 @@ def test_a_pose_that_sees_nothing_is_returned_unchanged(rng):
 
 def test_keep_refined_needs_a_lower_cost_and_most_of_the_view():
     t = np.eye(4)
-    assert keep_refined(PhotometricResult(t, 0.01, 0.005, 900, 1000, 0.1, 1.0))
-    assert not keep_refined(PhotometricResult(t, 0.01, 0.012, 900, 1000, 0.1, 1.0))     # worse
-    assert not keep_refined(PhotometricResult(t, 0.01, 0.001, 400, 1000, 0.1, 1.0))     # looked away
-    assert not keep_refined(PhotometricResult(t, np.inf, np.inf, 0, 0, 0.0, 0.0))
+    assert keep_refined(PhotometricResult(t, 0.01, 0.005, 900, 1000, 0.9, 0.1, 1.0))
+    assert not keep_refined(PhotometricResult(t, 0.01, 0.012, 900, 1000, 0.9, 0.1, 1.0))     # worse
+    assert not keep_refined(PhotometricResult(t, 0.01, 0.001, 400, 1000, 0.9, 0.1, 1.0))     # looked away
+    assert not keep_refined(PhotometricResult(t, np.inf, np.inf, 0, 0, -np.inf, 0.0, 0.0))
