@@ -262,7 +262,9 @@ class ImageToCloudResponse(BaseModel):
                                   "voxel_size after alignment (rigid mode's fitness)")
     inlier_rmse: float | None = Field(None, description="RGB-D: RMSE (m) over those points")
     status: str | None = Field(None, description="RGB-D: ok | uncertain | failed of the 3-D registration (calibrated, "
-                               "absent without a calibration); RGB only: failed when no pose was found")
+                               "absent without a calibration); RGB only (route matching): failed without a pose, ok when the photometric "
+                               "refinement was kept and explains >= pose.ok_explained (0.7) of the image's colour "
+                               "variation, else uncertain (a rule, not calibrated)")
     confidence: float | None = Field(None, ge=0.0, le=1.0, description="RGB-D: calibrated probability that the "
                                      "3-D registration is right (README: Trust)")
     trust_reasons: list[TrustReason] = Field(default_factory=list, description="RGB-D, when `status` is not ok: "

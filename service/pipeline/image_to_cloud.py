@@ -71,9 +71,12 @@ INLIER_PX_PER_WIDTH = 0.05     # RGB-D inlier gate: 5 % of the image width (32 p
 # pose.method "plan": P3P hypotheses verified by the whole plan (plan_pnp, the default since i2c 0.2.0 is served
 # with it); "ransac": the plan's mutual maxima through OpenCV's EPnP RANSAC (the route's first pose solver)
 # photometric: with a coloured cloud, refine the pose so that the cloud's colours land on their pixels
-# (service.pipeline.photometric; kept only where it lowers the photometric cost)
+# (service.pipeline.photometric; kept only where it lowers the photometric cost). ok_explained: the answer's
+# status is "ok" when the kept refinement explains at least this share of the image's colour variation at the
+# visible points, else "uncertain" (not calibrated into a probability; bench/i2c_photometric_probe.py)
 PNP_DEFAULTS = {"method": "plan", "min_confidence": 0.05, "reprojection_px": 8.0, "ransac_iterations": 2000,
-                "refine_iterations": 10, **PLAN_PNP_DEFAULTS, "photometric": True, **PHOTOMETRIC_DEFAULTS}
+                "refine_iterations": 10, **PLAN_PNP_DEFAULTS, "photometric": True, **PHOTOMETRIC_DEFAULTS,
+                "ok_explained": 0.7}
 PNP_METHODS = ("plan", "ransac")
 BACKBONE_INPUTS = ("image", "img_pixels", "cloud_patch_feats", "cloud_point_feats", "cloud_points_c",
                    "cloud_normals_c")                                    # export/export_i2c.py's graph contract
@@ -283,6 +286,17 @@ def _finish(t: F64, k: Intrinsics, pixels: F64, cloud_idx: NDArray[np.int64], co
                            np.where(np.isfinite(err), err, -1.0)[:, None]], axis=1) if len(cloud_idx) \
         else np.zeros((0, 5))
     return rows, int(inl.sum()), float(np.median(err[inl])) if inl.any() else None
+
+
+def matching_status(registered: bool, photometric: dict[str, Any] | None, ok_explained: float) -> str:
+    """Route matching's status: failed without a pose; ok when the photometric refinement was kept and the
+    cloud's colours explain at least ``ok_explained`` of the image's colour variation where the pose sees the
+    cloud; else uncertain (no colours, or they do not agree)."""
+    if not registered:
+        return "failed"
+    if photometric and photometric.get("kept") and (photometric.get("explained") or -1.0) >= ok_explained:
+        return "ok"
+    return "uncertain"
 
 
 @dataclass
@@ -649,7 +663,8 @@ class ImageToCloudPipeline:
             num_inliers=n_in, inlier_threshold_px=thr, reprojection_error_px=med, num_steps=steps, seed=seed,
             num_superpoints={"patches": len(pix_small), "cloud": len(ci.points_c)}, num_depth_points=0,
             image_size=(w, h), intrinsics=k, model=_model_ref(m.manifest),
-            status=None if registered else "failed", timings_ms=ms, route="matching", photometric_refinement=photo)
+            status=matching_status(registered, photo, float(cfg["ok_explained"])), timings_ms=ms, route="matching",
+            photometric_refinement=photo)
 
     def info(self) -> dict[str, Any]:
         """What /models and /readyz say about the mode."""

@@ -89,3 +89,12 @@ def test_keep_refined_needs_a_lower_cost_and_most_of_the_view():
     assert not keep_refined(PhotometricResult(t, 0.01, 0.012, 900, 1000, 0.9, 0.1, 1.0))     # worse
     assert not keep_refined(PhotometricResult(t, 0.01, 0.001, 400, 1000, 0.9, 0.1, 1.0))     # looked away
     assert not keep_refined(PhotometricResult(t, np.inf, np.inf, 0, 0, -np.inf, 0.0, 0.0))
+
+
+def test_matching_status_rule():
+    from service.pipeline.image_to_cloud import matching_status
+    assert matching_status(False, None, 0.7) == "failed"
+    assert matching_status(True, None, 0.7) == "uncertain"                    # no colours: no evidence
+    assert matching_status(True, {"kept": True, "explained": 0.8}, 0.7) == "ok"
+    assert matching_status(True, {"kept": True, "explained": 0.6}, 0.7) == "uncertain"
+    assert matching_status(True, {"kept": False, "explained": None}, 0.7) == "uncertain"

@@ -160,5 +160,7 @@ def test_trained_i2c_registers_a_development_view_from_rgb_only(dev_view, photom
     if photometric:
         assert r.photometric_refinement is not None and r.photometric_refinement["kept"]
         assert rmse < 0.02 and "photometric" in r.timings_ms
+        assert r.photometric_refinement["explained"] > 0.9 and r.status == "ok"
     else:
         assert r.photometric_refinement is None and 0.02 < rmse < 0.2   # the plan's pose alone: close, coarse
+        assert r.status == "uncertain"                                  # no photometric evidence
