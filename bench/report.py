@@ -216,7 +216,7 @@ def replace(text: str, key: str, body: str) -> str:
 TABLES = (("rigid", rigid_table), ("steps", steps_table), ("scaling", scaling_table), ("trust", trust_table),
           ("load", load_table), ("reliability", reliability_table), ("nonrigid", nonrigid_table),
           ("image_to_cloud", image_to_cloud_table), ("image_to_cloud-fresh", image_to_cloud_table),
-          ("steps_diagnosis", steps_diagnosis_table))
+          ("image_to_cloud-fresh-rgb", image_to_cloud_table), ("steps_diagnosis", steps_diagnosis_table))
 
 
 def render(text: str) -> str:

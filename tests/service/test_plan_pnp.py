@@ -161,6 +161,15 @@ def test_trained_i2c_registers_a_development_view_from_rgb_only(dev_view, photom
         assert r.photometric_refinement is not None and r.photometric_refinement["kept"]
         assert rmse < 0.02 and "photometric" in r.timings_ms
         assert r.photometric_refinement["explained"] > 0.9 and r.status == "ok"
+        # the JSON answer: a non-finite cost (nothing visible) is left out, never sent as NaN / Infinity
+        import dataclasses
+
+        from service.schemas import image_to_cloud_response
+        bad = dataclasses.replace(r, photometric_refinement={**r.photometric_refinement, "cost_before": float("inf")})
+        body = image_to_cloud_response(bad, "req-1")
+        json.dumps(body, allow_nan=False)
+        assert "cost_before" not in body["photometric_refinement"] and body["photometric_refinement"]["kept"]
+        assert body["status"] == "ok"
     else:
         assert r.photometric_refinement is None and 0.02 < rmse < 0.2   # the plan's pose alone: close, coarse
         assert r.status == "uncertain"                                  # no photometric evidence
