@@ -85,8 +85,7 @@ def main() -> None:
             row[name] = {**pose_errors(t, c["gt"], c["cloud"]), "time_s": time.perf_counter() - t0,
                          "kept": keep_refined(pr), "explained": pr.explained}
         if args.candidates > 0 and r.registered:
-            row["multi"] = multi_candidate(pipe, c, colors, img01, kk, args.candidates, cv2, refine_photometric,
-                                           keep_refined)
+            row["multi"] = multi_candidate(pipe, c, colors, img01, kk, args.candidates, cv2)
         rows.append(row)
         print(c["name"], f"plan {row['plan']['rmse']:.3f} m -> served {row['served']['rmse']:.3f} m", flush=True)
     methods = ["plan"] + list(SETTINGS) + (["multi"] if args.candidates > 0 else [])
@@ -115,8 +114,9 @@ def main() -> None:
 
 
 def multi_candidate(pipe: Any, c: dict[str, Any], colors: np.ndarray, img01: np.ndarray, kk: np.ndarray, n: int,
-                    cv2: Any, refine: Any, keep: Any) -> dict[str, Any]:
+                    cv2: Any) -> dict[str, Any]:
     """Refine the plan's n best distinct poses; the lowest final cost wins (and whether any was right)."""
+    from service.pipeline.photometric import keep_refined, refine_photometric
     from service.pipeline.plan_pnp import PLAN_PNP_DEFAULTS, plan_pnp
 
     m = pipe.i2c
@@ -134,8 +134,8 @@ def multi_candidate(pipe: Any, c: dict[str, Any], colors: np.ndarray, img01: np.
     best: tuple[float, np.ndarray] = (np.inf, cands[0])
     oracle = False
     for t in cands:
-        pr = refine(t, img01, kk, c["cloud"] - cen, colors, cv2)
-        tt, cost = (pr.transformation, pr.cost_after) if keep(pr) else (t, pr.cost_before)
+        pr = refine_photometric(t, img01, kk, c["cloud"] - cen, colors, cv2)
+        tt, cost = (pr.transformation, pr.cost_after) if keep_refined(pr) else (t, pr.cost_before)
         oracle |= pose_errors(tt, gt_c, c["cloud"] - cen)["rmse"] < 0.1
         if cost < best[0]:
             best = (cost, tt)

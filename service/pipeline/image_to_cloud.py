@@ -307,8 +307,7 @@ class MatchingPlans:
     num_steps: int
     cloud_inputs: CloudInputs            # of the re-centred cloud
     centre: F64                          # (3,) what was subtracted from the uploaded cloud
-    pixels_small: NDArray[np.float32]    # (P, 2) patch centres at the model's input size
-    pixels: F64                          # (P, 2) the same in the uploaded image's pixels
+    pixels: F64                          # (P, 2) patch centres in the uploaded image's pixels
     threshold_px: float                  # pose.reprojection_px in the uploaded image's pixels
 
 
@@ -596,7 +595,7 @@ class ImageToCloudPipeline:
         ms.update(t_ms)
         pix_full = np.stack([(pix_small[:, 0] + 0.5) / sx - 0.5, (pix_small[:, 1] + 0.5) / sy - 0.5], 1)
         thr = float(m.pose_cfg["reprojection_px"]) / sx                   # one training-size patch, in our pixels
-        return MatchingPlans(plans, steps, ci, c, pix_small, pix_full, thr)
+        return MatchingPlans(plans, steps, ci, c, pix_full, thr)
 
     def _rgb(self, image: NDArray[np.uint8], cloud: F64, k: Intrinsics, num_steps: int | None, seed: int,
              num_hypotheses: int, tick: Progress, colors: NDArray[np.floating] | None = None) -> ImageToCloudResult:
@@ -610,15 +609,14 @@ class ImageToCloudPipeline:
         ms: dict[str, float] = {}
         k_hyp = max(1, int(num_hypotheses))
         mp = self.matching_plans(image, cloud, colors, num_steps, seed, k_hyp, tick, ms)
-        plans, steps, ci, c, pix_small, pix_full, thr = (mp.plans, mp.num_steps, mp.cloud_inputs, mp.centre,
-                                                         mp.pixels_small, mp.pixels, mp.threshold_px)
+        ci, c, pix_full, thr = mp.cloud_inputs, mp.centre, mp.pixels, mp.threshold_px
         tick("pose", 0, k_hyp)
         t0 = time.perf_counter()
         cfg = m.pose_cfg
         sp = ci.points_c.astype(np.float64)                                # centred cloud frame
         best: tuple[float, F64 | None, F64] = (-1.0, None, np.zeros((0, 3)))
         cv2 = _cv2() if cfg["method"] == "plan" else None
-        for kk, plan in enumerate(plans):
+        for kk, plan in enumerate(mp.plans):
             tick("pose", kk, k_hyp)
             if cv2 is not None:                                            # method "plan"
                 pp = plan_pnp(plan, pix_full, sp, k.matrix(), thr, seed + kk, cv2,
@@ -660,8 +658,8 @@ class ImageToCloudPipeline:
         ms["total"] = round(sum(ms.values()), 2)
         return ImageToCloudResult(
             transformation=t_c2cam, used_depth=False, registered=registered, correspondences=rows,
-            num_inliers=n_in, inlier_threshold_px=thr, reprojection_error_px=med, num_steps=steps, seed=seed,
-            num_superpoints={"patches": len(pix_small), "cloud": len(ci.points_c)}, num_depth_points=0,
+            num_inliers=n_in, inlier_threshold_px=thr, reprojection_error_px=med, num_steps=mp.num_steps,
+            seed=seed, num_superpoints={"patches": len(pix_full), "cloud": len(ci.points_c)}, num_depth_points=0,
             image_size=(w, h), intrinsics=k, model=_model_ref(m.manifest),
             status=matching_status(registered, photo, float(cfg["ok_explained"])), timings_ms=ms, route="matching",
             photometric_refinement=photo)

@@ -105,23 +105,11 @@ def _level(image01: NDArray[np.float32], width: int, cv2: Any) -> NDArray[np.flo
     return cv2.GaussianBlur(image01, (0, 0), 1.0)
 
 
-def _explained(t: F64, pts: F64, col: F64, img: NDArray[np.float32], k: F64) -> float:
-    """How much of the image's colour variation at the visible points the cloud's colours explain (R^2)."""
-    pc = pts @ t[:3, :3].T + t[:3, 3]
-    vis, u, v = _visible(pc, k, img.shape[1], img.shape[0])
-    if vis.sum() < 50:
-        return -np.inf
-    obs = _bilinear(img, u[vis], v[vis])
-    a, b = _affine(obs, col[vis])
-    sst = float(((obs - obs.mean(0)) ** 2).sum())
-    return 1.0 - float(((obs - (a * col[vis] + b)) ** 2).sum()) / max(sst, 1e-12)
-
-
-def _cost(t: F64, pts: F64, col: F64, img: NDArray[np.float32], k: F64, huber: float,
-          fixed: bool = False) -> tuple[float, int]:
-    """Mean robust cost per point and channel -> (cost, points used). ``fixed``: over all the given points
-    (those that leave the image cost an outlier's 1.5 huber^2 each), so that a step cannot lower the cost by
-    looking away; else over the points visible under t (z-buffered)."""
+def _fit(t: F64, pts: F64, col: F64, img: NDArray[np.float32], k: F64, fixed: bool = False
+         ) -> tuple[F64 | None, F64 | None, int]:
+    """Project, sample the image and fit the gain / offset -> (observed colours, residuals, points used); the
+    arrays are None under 50 points. ``fixed``: every given point inside the image is used; else the
+    z-buffered visible ones."""
     pc = pts @ t[:3, :3].T + t[:3, 3]
     h, w = img.shape[:2]
     if fixed:
@@ -132,12 +120,34 @@ def _cost(t: F64, pts: F64, col: F64, img: NDArray[np.float32], k: F64, huber: f
     else:
         vis, u, v = _visible(pc, k, w, h)
     if vis.sum() < 50:
-        return np.inf, int(vis.sum())
+        return None, None, int(vis.sum())
     obs = _bilinear(img, u[vis], v[vis])
     a, b = _affine(obs, col[vis])
-    c, _ = _huber(obs - (a * col[vis] + b), huber)
-    total = c.sum() + (len(pts) - vis.sum()) * 3 * 1.5 * huber * huber if fixed else c.sum()
-    return float(total / (3 * (len(pts) if fixed else vis.sum()))), int(vis.sum())
+    return obs, obs - (a * col[vis] + b), int(vis.sum())
+
+
+def _cost(t: F64, pts: F64, col: F64, img: NDArray[np.float32], k: F64, huber: float,
+          fixed: bool = False) -> tuple[float, int]:
+    """Mean robust cost per point and channel -> (cost, points used; inf under 50 points). ``fixed``: over all
+    the given points (those that leave the image cost an outlier's 1.5 huber^2 each), so that a step cannot
+    lower the cost by looking away; else over the points visible under t (z-buffered)."""
+    _, res, n = _fit(t, pts, col, img, k, fixed)
+    if res is None:
+        return np.inf, n
+    c = _huber(res, huber)[0].sum()
+    total = c + (len(pts) - n) * 3 * 1.5 * huber * huber if fixed else c
+    return float(total / (3 * (len(pts) if fixed else n))), n
+
+
+def _final(t: F64, pts: F64, col: F64, img: NDArray[np.float32], k: F64, huber: float
+           ) -> tuple[float, int, float]:
+    """At the finest level, from one fit: the visible points' mean robust cost, their count, and how much of
+    the image's colour variation there the cloud's colours explain (R^2; -inf under 50 points)."""
+    obs, res, n = _fit(t, pts, col, img, k)
+    if obs is None or res is None:
+        return np.inf, n, -np.inf
+    sst = float(((obs - obs.mean(0)) ** 2).sum())
+    return float(_huber(res, huber)[0].sum() / (3 * n)), n, 1.0 - float((res ** 2).sum()) / max(sst, 1e-12)
 
 
 def refine_photometric(t_cloud_to_camera: F64, image01: NDArray[np.float32], k: F64, points: F64, colors: F64,
@@ -180,7 +190,8 @@ def refine_photometric(t_cloud_to_camera: F64, image01: NDArray[np.float32], k: 
             obs, gu, gv = sampled[:, :3], sampled[:, 3:6], sampled[:, 6:]      # (m, 3) each, per channel
             a, b = _affine(obs, c)
             r = obs - (a * c + b)                                             # (m, 3)
-            _, wgt = _huber(r, photometric_huber)
+            hub, wgt = _huber(r, photometric_huber)
+            cost = float(hub.mean())          # = _cost(t, pts[vis], ..., fixed=True): all of them are inside
             z = X[:, 2:3]
             fx, fy = kl[0, 0], kl[1, 1]
             # d r / d (v, w) for X' = X + w x X + v: a_vec = grad I . d pi / d X (per channel), J = [a_vec, X x a_vec]
@@ -189,7 +200,7 @@ def refine_photometric(t_cloud_to_camera: F64, image01: NDArray[np.float32], k: 
             av = np.stack([ax, ay, az], -1)                                    # (m, 3 ch, 3)
             aw = np.cross(X[:, None, :], av)                                   # (m, 3 ch, 3)
             J = np.concatenate([av, aw], -1).reshape(-1, 6)
-            cost, _ = _cost(t, X_w := pts[vis], c, img, kl, photometric_huber, fixed=True)
+            pv = pts[vis]
             rr, ww = r.reshape(-1), wgt.reshape(-1)
             H = (J * ww[:, None]).T @ J
             g = (J * ww[:, None]).T @ rr
@@ -203,7 +214,7 @@ def refine_photometric(t_cloud_to_camera: F64, image01: NDArray[np.float32], k: 
                 tn = np.eye(4)
                 tn[:3, :3] = rd @ t[:3, :3]
                 tn[:3, 3] = rd @ t[:3, 3] + step[:3]
-                cn, _ = _cost(tn, X_w, c, img, kl, photometric_huber, fixed=True)
+                cn, _ = _cost(tn, pv, c, img, kl, photometric_huber, fixed=True)
                 if cn < cost:
                     t, cost, lam, improved = tn, cn, max(lam / 3.0, 1e-6), True
                     break
@@ -211,8 +222,7 @@ def refine_photometric(t_cloud_to_camera: F64, image01: NDArray[np.float32], k: 
             if not improved or np.abs(step).max() < 1e-5:
                 break
         if li == len(levels) - 1:
-            after, n_vis = _cost(t, pts, col, img, kl, photometric_huber)
-            explained = _explained(t, pts, col, img, kl)
+            after, n_vis, explained = _final(t, pts, col, img, kl, photometric_huber)
     dr = t[:3, :3] @ t0[:3, :3].T
     ang = float(np.degrees(np.arccos(np.clip((np.trace(dr) - 1.0) / 2.0, -1.0, 1.0))))
     c_old = -t0[:3, :3].T @ t0[:3, 3]

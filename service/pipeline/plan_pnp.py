@@ -47,12 +47,23 @@ class PlanPose:
     refined_scores: F64 | None = None  # (keep,) their plan support
 
 
+def heaviest(plan: NDArray[np.floating], n: int) -> tuple[NDArray[np.int64], F64]:
+    """Every patch's ``n`` heaviest superpoints (at most M), heaviest first -> indices (P, n), masses (P, n).
+    A stable sort, so the first k columns are the same for any n >= k."""
+    n = max(1, min(int(n), plan.shape[1]))
+    j = np.argsort(-plan, axis=1, kind="stable")[:, :n]
+    return j, np.take_along_axis(np.asarray(plan, np.float64), j, axis=1)
+
+
+def _rows(j: NDArray[np.int64], mass: F64) -> F64:
+    """(P, n) indices and masses -> (P * n, 3) [patch, superpoint, mass], patch-major."""
+    i = np.repeat(np.arange(j.shape[0]), j.shape[1])
+    return np.stack([i, j.ravel(), mass.ravel()], axis=1).astype(np.float64)
+
+
 def candidates(plan: NDArray[np.floating], per_row: int) -> F64:
     """Every patch's ``per_row`` heaviest superpoints -> (P * per_row, 3) [patch, superpoint, mass]."""
-    per_row = max(1, min(int(per_row), plan.shape[1]))
-    j = np.argsort(-plan, axis=1, kind="stable")[:, :per_row]
-    i = np.repeat(np.arange(plan.shape[0]), per_row)
-    return np.stack([i, j.ravel(), plan[i, j.ravel()]], axis=1).astype(np.float64)
+    return _rows(*heaviest(plan, per_row))
 
 
 def draw_triples(patch: NDArray[np.int64], weight: F64, n: int, rng: np.random.Generator) -> NDArray[np.int64]:
@@ -121,18 +132,16 @@ def inlier_mask(rs: F64, ts: F64, points: F64, pixels: F64, kk: F64, threshold_p
     return (a * a + b * b < np.float32(threshold_px) ** 2 * z * z) & (z > min_z)
 
 
-def plan_support(rs: F64, ts: F64, plan: NDArray[np.floating], pixels: F64, points: F64, kk: F64, top: int,
+def plan_support(rs: F64, ts: F64, heavy: tuple[NDArray[np.int64], F64], pixels: F64, points: F64, kk: F64,
                  sigma: float, chunk: int = 64) -> tuple[F64, NDArray[np.int64]]:
     """The plan's support of each pose -> scores (H,) and each pose's best superpoint per patch (H, P).
 
-    score = sum over patches p of max over p's ``top`` heaviest superpoints j of
-    plan[p, j] * exp(-e_pj^2 / (2 sigma^2)), e_pj the pixel distance between superpoint j's projection and
-    patch p's centre."""
-    top = max(1, min(int(top), plan.shape[1]))
-    tj = np.argsort(-plan, axis=1, kind="stable")[:, :top]                # (P, top)
-    tm = np.take_along_axis(np.asarray(plan, np.float64), tj, axis=1)     # (P, top)
+    heavy: ``heaviest(plan, top)``, each patch's top heaviest superpoints j and their masses.
+    score = sum over patches p of max over those j of plan[p, j] * exp(-e_pj^2 / (2 sigma^2)), e_pj the pixel
+    distance between superpoint j's projection and patch p's centre."""
+    tj, tm = heavy
     scores = np.zeros(len(rs))
-    best = np.zeros((len(rs), plan.shape[0]), np.int64)
+    best = np.zeros((len(rs), tj.shape[0]), np.int64)
     for c0 in range(0, len(rs), chunk):
         u, v, _ = project_many(rs[c0:c0 + chunk], ts[c0:c0 + chunk], points, kk)
         du = u[:, tj] - pixels[None, :, 0, None]                         # (h, P, top)
@@ -164,7 +173,10 @@ def plan_pnp(plan: NDArray[np.floating], pixels: F64, points: F64, kk: F64, thre
     """Pose of the cloud in the camera from plan (P, M), patch centres (P, 2) and superpoints (M, 3)."""
     plan = np.asarray(plan, np.float64)
     rng = np.random.default_rng([int(seed) % (2 ** 32), 7])
-    cand = candidates(plan, per_row)
+    tj, tm = heaviest(plan, max(int(per_row), int(score_top)))          # one stable sort for both uses
+    n_row, n_top = (max(1, min(int(x), tj.shape[1])) for x in (per_row, score_top))
+    cand = _rows(tj[:, :n_row], tm[:, :n_row])
+    heavy = (tj[:, :n_top], tm[:, :n_top])
     ci, cj = cand[:, 0].astype(np.int64), cand[:, 1].astype(np.int64)
     obj, img = points[cj], pixels[ci]
     rs, ts = p3p_poses(obj, img, kk, draw_triples(ci, cand[:, 2], hypotheses, rng), cv2)
@@ -182,21 +194,21 @@ def plan_pnp(plan: NDArray[np.floating], pixels: F64, points: F64, kk: F64, thre
     for h in range(len(rs)):
         rs[h], ts[h] = _refine(rs[h], ts[h], obj[inl[h]], img[inl[h]], kk, cv2)
     sigma = max(1e-6, float(sigma_frac) * float(threshold_px))
-    scores, _ = plan_support(rs, ts, plan, pixels, points, kk, score_top, sigma)
+    scores, _ = plan_support(rs, ts, heavy, pixels, points, kk, sigma)
     refined = np.tile(np.eye(4), (len(rs), 1, 1))
     refined[:, :3, :3], refined[:, :3, 3] = rs, ts
     b = int(np.argmax(scores))
     r, t = rs[b], ts[b]
     assoc = np.zeros(plan.shape[0], np.int64)
     for _ in range(max(0, int(polish_rounds)) + 1):
-        _, best = plan_support(r[None], t[None], plan, pixels, points, kk, score_top, sigma)
+        _, best = plan_support(r[None], t[None], heavy, pixels, points, kk, sigma)
         assoc = best[0]
         e = reprojection_many(r[None], t[None], points[assoc], pixels, kk)[0]
         ok = e < threshold_px
         if ok.sum() < min_inliers:
             break
         r, t = _refine(r, t, points[assoc[ok]], pixels[ok], kk, cv2)
-    score = float(plan_support(r[None], t[None], plan, pixels, points, kk, score_top, sigma)[0][0])
+    score = float(plan_support(r[None], t[None], heavy, pixels, points, kk, sigma)[0][0])
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = r, t
     corr = np.stack([np.arange(plan.shape[0]), assoc, plan[np.arange(plan.shape[0]), assoc]], 1).astype(np.float64)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from service.pipeline.image_to_cloud import project, reprojection_errors
-from service.pipeline.plan_pnp import (candidates, draw_triples, inlier_mask, plan_pnp, plan_support,
+from service.pipeline.plan_pnp import (candidates, draw_triples, heaviest, inlier_mask, plan_pnp, plan_support,
                                        reprojection_many)
 from service.pipeline.pose import make_transform
 from tests.conftest import random_rigid
@@ -81,7 +81,7 @@ def test_plan_support_prefers_the_true_pose(rng):
     off = t.copy()
     off[:3, 3] += [0.05, 0.0, 0.0]
     rs, ts = np.stack([t[:3, :3], off[:3, :3]]), np.stack([t[:3, 3], off[:3, 3]])
-    s, best = plan_support(rs, ts, plan, pix, sp, K160.matrix(), 4, 2.0)
+    s, best = plan_support(rs, ts, heaviest(plan, 4), pix, sp, K160.matrix(), 2.0)
     assert s[0] > 2 * s[1]
     assert best.shape == (2, len(pix))
     # under the true pose most patches are associated with a superpoint that projects onto them
