@@ -243,6 +243,9 @@ class ImageToCloudResponse(BaseModel):
                                                  "was right)")
     photometric_refinement: PhotometricRefinement | None = Field(
         None, description="route matching with a coloured cloud: the photometric refinement of the PnP pose")
+    num_chains: int | None = Field(None, description="route matching: the DDIM chains whose plans were solved; "
+                                   "fewer than num_hypotheses when a chain repeated an earlier one's plan (at S = 1 "
+                                   "every chain gives the same plan, so one is solved)")
     registered: bool = Field(..., description="false when no pose was found (RGB only: PnP had < 6 inliers); the "
                              "transformation is then the identity")
     correspondences: list[tuple[float, float, int, float, float]] = Field(
@@ -348,7 +351,7 @@ def image_to_cloud_response(result: "ImageToCloudResult", request_id: str,
         photometric_refinement=None if result.photometric_refinement is None else {
             k: (round(float(v), 6) if isinstance(v, float) else v) for k, v in result.photometric_refinement.items()
             if not (isinstance(v, float) and not math.isfinite(v))},
-        correspondences=rows, num_correspondences=len(rows), num_inliers=result.num_inliers,
+        num_chains=result.num_chains, correspondences=rows, num_correspondences=len(rows), num_inliers=result.num_inliers,
         inlier_threshold_px=round(result.inlier_threshold_px, 3),
         reprojection_error_px=None if result.reprojection_error_px is None else round(result.reprojection_error_px, 3),
         image_size={"width": result.image_size[0], "height": result.image_size[1]},

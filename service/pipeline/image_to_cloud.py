@@ -68,6 +68,8 @@ MAX_DEPTH_POINTS = 100_000     # back-projected depth pixels handed to the rigid
 DEPTH_INVALID = (0, 65535)     # 0: no return; 65535: saturated / invalid in 7-Scenes and many Kinect dumps
 VISIBILITY_FRAME_VOXEL = 0.05  # m: the depth frame's subsample that finds its least-constrained direction
 INLIER_PX_PER_WIDTH = 0.05     # RGB-D inlier gate: 5 % of the image width (32 px at 640; one 8-px patch at 160)
+# I2CModel.plans: a chain whose plan is within this of an earlier chain's (max abs, plan masses in [0, 1]) repeats it
+REPEAT_TOLERANCE = 1e-4
 # pose.method "plan": P3P hypotheses verified by the whole plan (plan_pnp, the default since i2c 0.2.0 is served
 # with it); "ransac": the plan's mutual maxima through OpenCV's EPnP RANSAC (the route's first pose solver)
 # photometric: with a coloured cloud, refine the pose so that the cloud's colours land on their pixels
@@ -250,6 +252,7 @@ class ImageToCloudResult:
     route: str = "rgbd"                  # rgbd | depth (lifted RGB only) | matching (2-D / 3-D matches + PnP)
     depth_scale_correction: float | None = None   # route depth: factor applied to the predicted depth
     photometric_refinement: dict[str, Any] | None = None   # route matching with colours: what the refinement did
+    num_chains: int | None = None        # route matching: DDIM chains solved (fewer than asked when one repeated)
     visibility_shift_m: float | None = None  # RGB-D: how far the depth-frame check moved the camera (0: kept)
     fitness: float | None = None         # RGB-D: of the depth cloud on the cloud (rigid mode's semantics)
     inlier_rmse: float | None = None
@@ -357,7 +360,13 @@ class I2CModel:
     def plans(self, image01: NDArray[np.float32], pixels: NDArray[np.float32], ci: CloudInputs,
               num_steps: int | None, seed: int, num_hypotheses: int, tick: Progress
               ) -> tuple[list[NDArray[np.float32]], int, dict[str, float]]:
-        """Backbone once, then ``num_hypotheses`` DDIM chains: -> final x0_pred (P, M) of each, S, timings."""
+        """Backbone once, then up to ``num_hypotheses`` DDIM chains: -> final x0_pred (P, M) of each, S, timings.
+
+        The chains stop at the first one whose plan repeats an earlier chain's (max |difference| <
+        ``REPEAT_TOLERANCE``): the denoiser is then not reading x_T, so further chains would only repeat it.
+        That is what the served i2c model does at its S = 1: the chain is one x0 prediction from x_T at
+        t = 999 (alpha_bar 2e-9: pure noise), and on development views the chains' plans differed by
+        < 1e-6. Solving the same plan again only cost time (two of the three PnP runs of route matching)."""
         ms: dict[str, float] = {}
         tick("backbone", 0, 1)
         t0 = time.perf_counter()
@@ -377,6 +386,8 @@ class I2CModel:
             tick("denoise", k * schedule.num_steps, total)
             res = sample(self.denoiser, schedule, feats, shape, np.random.default_rng([seed, k]), 1.0,
                          lambda i, n, k=k: tick("denoise", k * n + i, total), noise=self.noise)
+            if any(float(np.abs(res.x0_pred - q).max()) < REPEAT_TOLERANCE for q in out):
+                break
             out.append(res.x0_pred)
         ms["denoise"] = round((time.perf_counter() - t0) * 1000.0, 2)
         return out, schedule.num_steps, ms
@@ -662,7 +673,7 @@ class ImageToCloudPipeline:
             seed=seed, num_superpoints={"patches": len(pix_full), "cloud": len(ci.points_c)}, num_depth_points=0,
             image_size=(w, h), intrinsics=k, model=_model_ref(m.manifest),
             status=matching_status(registered, photo, float(cfg["ok_explained"])), timings_ms=ms, route="matching",
-            photometric_refinement=photo)
+            photometric_refinement=photo, num_chains=len(mp.plans))
 
     def info(self) -> dict[str, Any]:
         """What /models and /readyz say about the mode."""

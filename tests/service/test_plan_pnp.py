@@ -129,6 +129,41 @@ def test_an_unknown_pose_method_is_refused_at_load(monkeypatch):
         image_to_cloud.I2CModel.load(GOLDEN_I2C, 1)
 
 
+# ------------------------------------------------------------------------------------- the chains' repeat stop
+
+@pytest.mark.parametrize("reads_noise", [True, False])
+def test_i2c_chains_stop_when_a_plan_repeats(reads_noise, monkeypatch):
+    """A denoiser that ignores x_T gives every chain the same plan: the first repeat ends the chains. One that
+    reads it gives each chain its own plan, and all num_hypotheses run."""
+    import service.pipeline.image_to_cloud as i2c
+    from service.pipeline.sampler import SampleResult
+
+    calls = []
+
+    def fake_sample(denoiser, schedule, feats, shape, rng, scale, on_step=None, noise="gaussian"):
+        calls.append(1)
+        x = np.full(shape, 0.5, np.float32)
+        if reads_noise:
+            x += rng.uniform(0, 1e-2, shape).astype(np.float32)                # a different plan per seed
+        return SampleResult(x, [])
+
+    class Graph:
+        def run(self, **kw):
+            return {"img_feats": np.zeros((1, 4, 8), np.float32), "cloud_feats": np.zeros((1, 5, 8), np.float32)}
+
+    m = object.__new__(i2c.I2CModel)
+    m.backbone, m.denoiser, m.needs_color, m.noise = Graph(), None, False, "deformable"
+    m.manifest = type("M", (), {"data": {"schedule": {"alpha_bar": [0.5] * 1000, "timesteps": [999, 0],
+                                                       "num_train_timesteps": 1000}}})()
+    ci = type("CI", (), {"patch_feats": None, "point_feats": None, "points_c": np.zeros((5, 3), np.float32),
+                         "normals_c": None})()
+    monkeypatch.setattr(i2c, "sample", fake_sample)
+    plans, steps, _ = m.plans(np.zeros((8, 8, 3), np.float32), np.zeros((4, 2), np.float32), ci, None, 0, 4,
+                              lambda *a: None)
+    assert steps == 1
+    assert len(plans) == (4 if reads_noise else 1) and len(calls) == (4 if reads_noise else 2)
+
+
 # ------------------------------------------------------------------------------------- trained i2c, end to end
 
 TRAINED_I2C = GOLDEN_I2C.parents[2] / "artifacts" / "diffreg-i2c-0.2.0"
@@ -152,7 +187,8 @@ def test_trained_i2c_registers_a_development_view_from_rgb_only(dev_view, photom
     m.pose_cfg["photometric"] = photometric
     pipe = ImageToCloudPipeline(None, m)                                  # route matching needs no rigid model
     k = Intrinsics(float(s.K[0, 0]), float(s.K[1, 1]), float(s.K[0, 2]), float(s.K[1, 2]))
-    r = pipe._rgb(s.image, s.cloud, k, None, 0, 1, lambda *a: None, s.cloud_colors.astype(np.float64) / 255.0)
+    r = pipe._rgb(s.image, s.cloud, k, None, 0, 3, lambda *a: None, s.cloud_colors.astype(np.float64) / 255.0)
+    assert r.num_chains == 1                                              # S = 1: the chains repeat one plan
     d = (s.cloud @ r.transformation[:3, :3].T + r.transformation[:3, 3]) - \
         (s.cloud @ s.T_cloud_to_camera[:3, :3].T + s.T_cloud_to_camera[:3, 3])
     rmse = float(np.sqrt((d ** 2).sum(1).mean()))
