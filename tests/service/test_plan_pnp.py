@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from service.pipeline.image_to_cloud import project, reprojection_errors
-from service.pipeline.plan_pnp import (candidates, draw_triples, heaviest, inlier_mask, plan_pnp, plan_support,
-                                       reprojection_many)
+from service.pipeline.plan_pnp import (candidates, draw_triples, heaviest, inlier_mask, p3p_many, plan_pnp,
+                                       plan_support, refine_many, reprojection_many)
 from service.pipeline.pose import make_transform
 from tests.conftest import random_rigid
 from tests.service.test_image_to_cloud import GOLDEN_I2C, K160
@@ -74,6 +74,74 @@ def test_inlier_mask_matches_the_reprojection_errors(rng):
     near = np.abs(e - 20.0) > 1e-3                                        # float32 may differ on the edge
     np.testing.assert_array_equal(m[near], (e < 20.0)[near])
     assert not m[2].any()
+
+
+def triples(rng: np.random.Generator, n: int, noise_px: float = 0.0):
+    """n random camera poses, each seeing three points -> world (n, 3, 3), pixels (n, 3, 2), R (n, 3, 3), t (n, 3)."""
+    cam = rng.uniform([-1.5, -1, 1.5], [1.5, 1, 5], (n, 3, 3))
+    r = np.stack([cv2.Rodrigues(a)[0] for a in rng.normal(size=(n, 3))])
+    t = rng.normal(size=(n, 3))
+    world = np.einsum("nji,nkj->nki", r, cam - t[:, None])                 # R^T (p_cam - t)
+    kk = K160.matrix()
+    pix = cam @ kk.T
+    return world, pix[..., :2] / pix[..., 2:] + rng.normal(0, noise_px, (n, 3, 2)), r, t
+
+
+def rays(pix: np.ndarray) -> np.ndarray:
+    kk = K160.matrix()
+    d = np.concatenate([(pix - kk[:2, 2]) / [kk[0, 0], kk[1, 1]], np.ones(pix.shape[:-1] + (1,))], -1)
+    return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+
+def test_p3p_many_recovers_exact_poses_and_every_solution_fits(rng):
+    world, pix, r0, t0 = triples(rng, 400)
+    r, t, src = p3p_many(world, rays(pix))
+    kk = K160.matrix()
+    for i in range(400):
+        err = np.abs(r[src == i] - r0[i]).max((1, 2)) + np.abs(t[src == i] - t0[i]).max(1)
+        assert len(err) and err.min() < 1e-6, i                                            # the true pose is among the solutions
+    cam = np.einsum("hij,hnj->hni", r, world[src]) + t[:, None]
+    assert (cam[..., 2] > 0).all()                                       # all three points in front
+    uv = cam @ kk.T
+    assert np.abs(uv[..., :2] / uv[..., 2:] - pix[src]).max() < 1e-6     # and each solution reprojects exactly
+
+
+def test_p3p_many_gives_opencvs_ap3p_solutions_in_front_of_the_camera(rng):
+    world, pix, _, _ = triples(rng, 300, noise_px=0.5)
+    r, t, src = p3p_many(world, rays(pix))
+    kk = K160.matrix()
+    for i in range(300):
+        _, rv, tv = cv2.solveP3P(world[i].reshape(-1, 1, 3), pix[i].reshape(-1, 1, 2), kk, None,
+                                 flags=cv2.SOLVEPNP_AP3P)
+        theirs = [(cv2.Rodrigues(a)[0], np.ravel(b)) for a, b in zip(rv, tv)]
+        theirs = [(a, b) for a, b in theirs if ((world[i] @ a.T + b)[:, 2] > 0).all()]
+        ours = list(zip(r[src == i], t[src == i]))
+        assert len(ours) == len(theirs), i
+        for a, b in theirs:
+            assert min(np.abs(a - c).max() + np.abs(b - d).max() for c, d in ours) < 1e-4
+
+
+def test_refine_many_reaches_opencvs_levenberg_marquardt(rng):
+    """Start 40 poses off the truth, each on its own subset of 60 noisy pairs: the batched refinement ends at
+    (or below) the squared error of OpenCV's solvePnPRefineLM from the same start."""
+    kk = K160.matrix()
+    t_true = make_transform(random_rigid(rng, 0.0)[:3, :3], np.array([0.1, -0.2, 0.4]))
+    cam = rng.uniform([-1.5, -1, 1.5], [1.5, 1, 4], (60, 3))
+    obj = (cam - t_true[:3, 3]) @ t_true[:3, :3]
+    uv, _ = project(np.eye(4), K160, cam)
+    img = uv + rng.normal(0, 1.0, uv.shape)
+    rs = np.stack([cv2.Rodrigues(cv2.Rodrigues(t_true[:3, :3])[0] + rng.normal(0, 0.05, (3, 1)))[0] for _ in range(40)])
+    ts = t_true[:3, 3] + rng.normal(0, 0.1, (40, 3))
+    masks = rng.random((40, 60)) < 0.5
+    r, t = refine_many(rs, ts, obj, img, kk, masks)
+    mine = ((reprojection_many(r, t, obj, img, kk) ** 2) * masks).sum(1)
+    start = ((reprojection_many(rs, ts, obj, img, kk) ** 2) * masks).sum(1)
+    for h in range(40):
+        rv, tv = cv2.solvePnPRefineLM(obj[masks[h]].reshape(-1, 1, 3), img[masks[h]].reshape(-1, 1, 2), kk, None,
+                                      cv2.Rodrigues(rs[h])[0], ts[h].reshape(3, 1).copy())
+        theirs = (reprojection_many(cv2.Rodrigues(rv)[0][None], tv.reshape(1, 3), obj, img, kk)[0] ** 2)[masks[h]].sum()
+        assert mine[h] <= theirs * (1 + 1e-6) + 1e-9 and mine[h] < start[h]
+    np.testing.assert_allclose(np.einsum("hij,hkj->hik", r, r), np.tile(np.eye(3), (40, 1, 1)), atol=1e-9)
 
 
 def test_plan_support_prefers_the_true_pose(rng):
