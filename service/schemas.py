@@ -225,8 +225,16 @@ class PhotometricRefinement(BaseModel):
                                     "points that the cloud's colours explain under the refined pose (R^2, 1 = all; "
                                     "absent when the refinement was not kept); a right pose explains most of it")
     visible_points: int = Field(..., description="cloud points the refined pose sees (z-buffered, sub-sampled)")
-    moved: float = Field(..., description="how far the refinement moved the camera centre, in the cloud's units")
+    moved: float = Field(..., description="how far the answer's camera centre is from the chosen hypothesis's, in the "
+                         "cloud's units")
     turned_deg: float = Field(..., description="how far it turned the camera")
+    hypotheses_scored: int = Field(0, description="PnP hypotheses scored by how well the cloud's colours explain "
+                                   "the image (coarse); moved / turned_deg are from the chosen one")
+    candidates_refined: int = Field(0, description="the best distinct ones refined quickly, to choose between them")
+    chosen_rank: int = Field(-1, description="the chosen candidate's rank by that score (0 = best; -1 = no choice, "
+                             "the PnP's own pick)")
+    changed_hypothesis: bool = Field(False, description="true when the chosen hypothesis is not the one the PnP "
+                                     "verification picked")
 
 
 class ImageToCloudResponse(BaseModel):

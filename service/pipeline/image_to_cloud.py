@@ -54,7 +54,7 @@ from service.pipeline.sampler import sample
 from service.pipeline.images import Intrinsics
 from service.pipeline.manifest import ModelManifest
 from service.pipeline.mono_depth import MonoDepthModel
-from service.pipeline.photometric import PHOTOMETRIC_DEFAULTS, keep_refined, refine_photometric
+from service.pipeline.photometric import CHOICE_DEFAULTS, PHOTOMETRIC_DEFAULTS, choose_and_refine, keep_refined
 from service.pipeline.plan_pnp import PLAN_PNP_DEFAULTS, plan_pnp
 from service.pipeline.pose import fitness_rmse, make_transform, rigid_inverse, scale_icp
 from service.pipeline.preprocess import voxel_downsample
@@ -78,7 +78,7 @@ REPEAT_TOLERANCE = 1e-4
 # visible points, else "uncertain" (not calibrated into a probability; bench/i2c_photometric_probe.py)
 PNP_DEFAULTS = {"method": "plan", "min_confidence": 0.05, "reprojection_px": 8.0, "ransac_iterations": 2000,
                 "refine_iterations": 10, **PLAN_PNP_DEFAULTS, "photometric": True, **PHOTOMETRIC_DEFAULTS,
-                "ok_explained": 0.7}
+                **CHOICE_DEFAULTS, "ok_explained": 0.7}
 PNP_METHODS = ("plan", "ransac")
 BACKBONE_INPUTS = ("image", "img_pixels", "cloud_patch_feats", "cloud_point_feats", "cloud_points_c",
                    "cloud_normals_c")                                    # export/export_i2c.py's graph contract
@@ -289,6 +289,13 @@ def _finish(t: F64, k: Intrinsics, pixels: F64, cloud_idx: NDArray[np.int64], co
                            np.where(np.isfinite(err), err, -1.0)[:, None]], axis=1) if len(cloud_idx) \
         else np.zeros((0, 5))
     return rows, int(inl.sum()), float(np.median(err[inl])) if inl.any() else None
+
+
+def _motion(a: F64, b: F64) -> dict[str, float]:
+    """How far pose b's camera is from pose a's (T_cloud_to_camera each): moved (centre distance), turned_deg."""
+    dr = b[:3, :3] @ a[:3, :3].T
+    ang = float(np.degrees(np.arccos(np.clip((np.trace(dr) - 1.0) / 2.0, -1.0, 1.0))))
+    return {"moved": float(np.linalg.norm(b[:3, :3].T @ b[:3, 3] - a[:3, :3].T @ a[:3, 3])), "turned_deg": ang}
 
 
 def matching_status(registered: bool, photometric: dict[str, Any] | None, ok_explained: float) -> str:
@@ -627,6 +634,7 @@ class ImageToCloudPipeline:
         sp = ci.points_c.astype(np.float64)                                # centred cloud frame
         best: tuple[float, F64 | None, F64] = (-1.0, None, np.zeros((0, 3)))
         cv2 = _cv2() if cfg["method"] == "plan" else None
+        hyps: list[F64] = []                                               # every chain's refined hypotheses
         for kk, plan in enumerate(mp.plans):
             tick("pose", kk, k_hyp)
             if cv2 is not None:                                            # method "plan"
@@ -635,6 +643,8 @@ class ImageToCloudPipeline:
                 t_c, corr, score = pp.transformation, pp.correspondences, pp.score
                 if t_c is None:
                     corr = mutual_max(plan, float(cfg["min_confidence"]))
+                elif pp.refined is not None:
+                    hyps.append(pp.refined)
             else:                                                          # method "ransac" (or no OpenCV)
                 corr = mutual_max(plan, float(cfg["min_confidence"]))
                 i, j = corr[:, 0].astype(np.int64), corr[:, 1].astype(np.int64)
@@ -649,15 +659,19 @@ class ImageToCloudPipeline:
         cv2p = _cv2() if registered and colors is not None and cfg["photometric"] else None
         if cv2p is not None:
             t1 = time.perf_counter()
-            pr = refine_photometric(t_c, image.astype(np.float32) / 255.0, k.matrix(), cloud - c,
-                                    np.asarray(colors, np.float64), cv2p, seed=seed,
-                                    **{key: cfg[key] for key in PHOTOMETRIC_DEFAULTS})
+            poses = np.concatenate([t_c[None]] + hyps)                     # the PnP's pick first
+            ch = choose_and_refine(poses, image.astype(np.float32) / 255.0, k.matrix(), cloud - c,
+                                   np.asarray(colors, np.float64), cv2p, seed=seed,
+                                   **{key: cfg[key] for key in CHOICE_DEFAULTS},
+                                   **{key: cfg[key] for key in PHOTOMETRIC_DEFAULTS})
+            pr = ch.refinement
             kept = keep_refined(pr)
-            if kept:
-                t_c = pr.transformation
+            t_c = pr.transformation if kept else ch.start
             photo = {"kept": kept, "cost_before": pr.cost_before, "cost_after": pr.cost_after,
                      "explained": pr.explained if kept else None, "visible_points": pr.visible,
-                     "moved": pr.moved_m, "turned_deg": pr.turned_deg}
+                     **_motion(ch.hypothesis, t_c), "hypotheses_scored": ch.scored,
+                     "candidates_refined": ch.refined, "chosen_rank": ch.chosen_rank,
+                     "changed_hypothesis": bool(not np.allclose(ch.hypothesis, poses[0]))}
             ms["photometric"] = round((time.perf_counter() - t1) * 1000.0, 2)
         t_c2cam = t_c @ make_transform(np.eye(3), -c) if t_c is not None else np.eye(4)   # un-centre the cloud
         cloud_idx = _input_index(ci, corr[:, 1], cKDTree(ci.points_f))     # superpoint -> an uploaded point

@@ -34,6 +34,13 @@ F64 = NDArray[np.float64]
 # 20 development views converge as with 30,000 or 10,000, in half the time of 30,000
 PHOTOMETRIC_DEFAULTS = {"photometric_widths": [160, 320], "photometric_iterations": 12, "photometric_points": 15000,
                         "photometric_huber": 0.1}
+# the choice among the PnP's hypotheses (choose_and_refine): score them all by photometric_scores (score_points
+# cloud points, image at score_width), refine the ``candidates`` best distinct ones quickly (quick_points,
+# quick_widths), take the one that explains most, refine it fully. 0 candidates: refine the PnP's own pick only.
+# On 60 development views (bench/i2c_photometric_probe.py --choice) this took route matching from 23 to 33-36
+# right poses; 4 candidates, 2,000 / 5,000 points: see docs/findings.md
+CHOICE_DEFAULTS = {"photometric_candidates": 4, "photometric_score_points": 2000, "photometric_score_width": 80,
+                   "photometric_quick_points": 5000, "photometric_quick_widths": [160]}
 
 
 @dataclass
@@ -233,6 +240,122 @@ def refine_photometric(t_cloud_to_camera: F64, image01: NDArray[np.float32], k: 
     c_new = -t[:3, :3].T @ t[:3, 3]
     return PhotometricResult(t, float(before), float(after), int(n_vis), int(n_before), float(explained),
                              float(np.linalg.norm(c_new - c_old)), ang)
+
+
+def photometric_scores(poses: F64, image01: NDArray[np.float32], k: F64, points: F64, colors: F64, cv2: Any,
+                       width: int = 80, chunk: int = 128) -> F64:
+    """How well each of H candidate poses (H, 4, 4) explains the image by the cloud's colours -> (H,): the R^2 of
+    a per-channel gain / offset fit of the image colours (at ``width`` pixels, blurred) at the points' projections
+    to their colours, over the points that land inside the image (-inf under 50 of them; a gain below 0 counts
+    as 0). No z-buffer: a coarse test for many poses at once, to choose which to refine. points (n, 3) (a few
+    thousand), colors (n, 3). float32, sums only (one GEMM projects a chunk of poses)."""
+    img = _level(np.ascontiguousarray(image01, np.float32), width, cv2)
+    h, w = img.shape[:2]
+    sx, sy = w / image01.shape[1], h / image01.shape[0]
+    fx, fy, cx, cy = (np.float32(x) for x in (k[0, 0] * sx, k[1, 1] * sy, (k[0, 2] + 0.5) * sx - 0.5,
+                                               (k[1, 2] + 0.5) * sy - 0.5))
+    planes = [np.ascontiguousarray(img[..., ch]).ravel() for ch in range(3)]
+    col = np.asarray(colors, np.float32)
+    pts_t = np.asarray(points, np.float32).T
+    poses = np.asarray(poses, np.float64)
+    out = np.full(len(poses), -np.inf)
+    for c0 in range(0, len(poses), chunk):
+        t = poses[c0:c0 + chunk]
+        hh = len(t)
+        q = (t[:, :3, :3].reshape(3 * hh, 3).astype(np.float32) @ pts_t).reshape(hh, 3, -1)
+        q += t[:, :3, 3].astype(np.float32)[:, :, None]
+        z = q[:, 2]
+        front = z > 1e-3
+        zz = np.where(front, z, np.float32(1.0))
+        u = fx * q[:, 0] / zz + cx
+        v = fy * q[:, 1] / zz + cy
+        wgt = (front & (u >= 0.5) & (u <= w - 1.5) & (v >= 0.5) & (v <= h - 1.5)).astype(np.float32)
+        u = np.clip(u, 0.0, w - 1.000001)
+        v = np.clip(v, 0.0, h - 1.000001)
+        u0, v0 = np.minimum(u.astype(np.int64), w - 2), np.minimum(v.astype(np.int64), h - 2)
+        du, dv = u - u0, v - v0
+        i = v0 * w + u0
+        n = wgt.sum(1, dtype=np.float64)
+        so, soo, soc = (np.zeros((hh, 3)) for _ in range(3))
+        for ch in range(3):                                               # planar: one channel at a time
+            f = planes[ch]
+            top = np.take(f, i)
+            top += (np.take(f, i + 1) - top) * du
+            bot = np.take(f, i + w)
+            bot += (np.take(f, i + w + 1) - bot) * du
+            obs = top + (bot - top) * dv                                  # (hh, n)
+            ow = obs * wgt
+            so[:, ch], soo[:, ch] = ow.sum(1, dtype=np.float64), (ow * obs).sum(1, dtype=np.float64)
+            soc[:, ch] = ow.astype(np.float64) @ col[:, ch].astype(np.float64)
+        sc, scc = wgt.astype(np.float64) @ col, wgt.astype(np.float64) @ (col.astype(np.float64) ** 2)
+        nn = np.maximum(n, 1.0)[:, None]
+        sxx, syy, sxy = scc - sc * sc / nn, soo - so * so / nn, soc - so * sc / nn    # centred, per channel
+        a = np.clip(sxy / np.maximum(sxx, 1e-6 * nn), 0.0, 4.0)
+        ssr = (syy - 2 * a * sxy + a * a * sxx).sum(1)
+        r2 = 1.0 - ssr / np.maximum(syy.sum(1), 1e-12)
+        out[c0:c0 + hh] = np.where(n >= 50, r2, -np.inf)
+    return out
+
+
+def distinct_poses(poses: F64, n: int, metres: float = 0.2, degrees: float = 10.0) -> list[int]:
+    """Indices of the first n poses (H, 4, 4), in the given order, that differ from every earlier chosen one by
+    more than ``metres`` in translation or ``degrees`` in rotation."""
+    out: list[int] = []
+    for i, t in enumerate(poses):
+        if all(np.linalg.norm(t[:3, 3] - poses[j][:3, 3]) > metres or np.degrees(np.arccos(np.clip(
+                (np.trace(t[:3, :3] @ poses[j][:3, :3].T) - 1.0) / 2.0, -1.0, 1.0))) > degrees for j in out):
+            out.append(i)
+        if len(out) >= n:
+            break
+    return out
+
+
+@dataclass
+class Choice:
+    """What choose_and_refine did."""
+
+    refinement: PhotometricResult    # the full refinement of the chosen start
+    hypothesis: F64                  # (4, 4) the chosen hypothesis, as the PnP gave it
+    start: F64                       # (4, 4) where the full refinement started (the hypothesis, quick-refined)
+    scored: int                      # hypotheses scored
+    refined: int                     # candidates refined quickly
+    chosen_rank: int                 # the chosen candidate's rank by score (0: the best scored; -1: no choice)
+
+
+def choose_and_refine(poses: F64, image01: NDArray[np.float32], k: F64, points: F64, colors: F64, cv2: Any,
+                      seed: int = 0, photometric_candidates: int = 4, photometric_score_points: int = 2000,
+                      photometric_score_width: int = 80, photometric_quick_points: int = 5000,
+                      photometric_quick_widths: list[int] = (160,), **refine: Any) -> Choice:
+    """Pick among H pose hypotheses (H, 4, 4), the PnP's own pick first, by the image, then refine the pick.
+
+    1. every hypothesis is scored by ``photometric_scores`` (R^2 of the colours, coarse image, no z-buffer);
+    2. the ``photometric_candidates`` best distinct ones (0.2 m / 10 degrees apart) get a quick refinement;
+    3. the one whose kept quick refinement explains most (the first, when none was kept) is refined fully from
+       where its quick refinement ended (at the levels finer than the quick one's only). ``photometric_candidates`` 0: step 3 on poses[0] only (the PnP's pick).
+    ``refine``: refine_photometric's settings for the full refinement."""
+    poses = np.asarray(poses, np.float64)
+    if int(photometric_candidates) <= 0 or len(poses) == 1:
+        return Choice(refine_photometric(poses[0], image01, k, points, colors, cv2, seed=seed, **refine),
+                      poses[0], poses[0], 0, 0, -1)
+    rng = np.random.default_rng([seed, 11])
+    pick = rng.choice(len(points), min(len(points), int(photometric_score_points)), replace=False)
+    scores = photometric_scores(poses, image01, k, points[pick], colors[pick], cv2, int(photometric_score_width))
+    order = np.argsort(-scores, kind="stable")
+    cand = [int(order[i]) for i in distinct_poses(poses[order], int(photometric_candidates))]
+    quick_kw = {**refine, "photometric_points": int(photometric_quick_points),
+                "photometric_widths": list(photometric_quick_widths)}
+    best: tuple[float, int, F64] = (-np.inf, 0, poses[cand[0]])
+    for rank, i in enumerate(cand):
+        q = refine_photometric(poses[i], image01, k, points, colors, cv2, seed=seed, **quick_kw)
+        if keep_refined(q) and q.explained > best[0]:
+            best = (q.explained, rank, q.transformation)
+    explained, rank, start = best
+    if np.isfinite(explained):                      # quick-refined: the full refinement skips the levels it did
+        finer = [w for w in refine.get("photometric_widths", PHOTOMETRIC_DEFAULTS["photometric_widths"])
+                 if int(w) > max(int(x) for x in photometric_quick_widths)]
+        refine = {**refine, "photometric_widths": finer or list(photometric_quick_widths)[-1:]}
+    full = refine_photometric(start, image01, k, points, colors, cv2, seed=seed, **refine)
+    return Choice(full, poses[cand[rank]], start, len(poses), len(cand), rank)
 
 
 def keep_refined(r: PhotometricResult, min_visible_share: float = 0.5) -> bool:

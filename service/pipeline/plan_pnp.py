@@ -31,7 +31,9 @@ from numpy.typing import NDArray
 
 F64 = NDArray[np.float64]
 
-PLAN_PNP_DEFAULTS = {"hypotheses": 5000, "keep": 300, "per_row": 2, "score_top": 8, "sigma_frac": 0.5,
+# hypotheses / keep: 10,000 / 600 since the photometric choice (choose_and_refine) picks among the kept ones: more
+# of them are right (60 development views: one of the 300 best of 5,000 right for 20, of the 600 of 10,000 for 25)
+PLAN_PNP_DEFAULTS = {"hypotheses": 10000, "keep": 600, "per_row": 2, "score_top": 8, "sigma_frac": 0.5,
                      "polish_rounds": 2, "min_inliers": 6}
 
 
@@ -87,6 +89,40 @@ def _pmul(a: F64, b: F64) -> F64:
     return out
 
 
+def quartic_roots(poly: F64) -> NDArray[np.complex128]:
+    """Quartics (N, 5), lowest degree first, poly[:, 4] != 0 -> their complex roots (N, 4), by Ferrari's method
+    (depressed quartic, Cardano on the resolvent cubic, the resolvent root farthest from p / 2). Batched closed
+    form: 3x faster than the companion matrices' eigenvalues, as accurate on random real-rooted quartics."""
+    a4 = poly[:, 4]
+    b, c, d, e = (poly[:, 3] / a4, poly[:, 2] / a4, poly[:, 1] / a4, poly[:, 0] / a4)
+    b2 = b * b
+    p = c - 3 * b2 / 8
+    q = d - b * c / 2 + b2 * b / 8
+    r = e - b * d / 4 + b2 * c / 16 - 3 * b2 * b2 / 256
+    # resolvent z^3 + A z^2 + B z + C, A = -p/2, B = -r, C = (4 p r - q^2) / 8
+    A, B, C = -p / 2, -r, (4 * p * r - q * q) / 8
+    P = B - A * A / 3
+    Q = 2 * A ** 3 / 27 - A * B / 3 + C
+    sq = np.sqrt((Q * Q / 4 + P ** 3 / 27).astype(np.complex128))
+    w1, w2 = -Q / 2 + sq, -Q / 2 - sq
+    w = np.where(np.abs(w1) >= np.abs(w2), w1, w2)
+    u = w ** (1.0 / 3.0)
+    om = np.exp(2j * np.pi / 3 * np.arange(3))
+    uk = u[:, None] * om[None]
+    safe = np.abs(uk) > 1e-300
+    t = np.where(safe, uk - P[:, None] / (3 * np.where(safe, uk, 1)), 0)
+    z = t - A[:, None] / 3                                              # (N, 3)
+    k = np.argmax(np.abs(2 * z - p[:, None]), axis=1)
+    z = z[np.arange(len(z)), k]
+    s = np.sqrt(2 * z - p)
+    s_safe = np.where(np.abs(s) > 1e-300, s, 1)
+    h = q / (2 * s_safe)
+    d1 = np.sqrt(s * s - 4 * (z + h))
+    d2 = np.sqrt(s * s - 4 * (z - h))
+    y = np.stack([(s + d1) / 2, (s - d1) / 2, (-s + d2) / 2, (-s - d2) / 2], 1)
+    return y - b[:, None] / 4
+
+
 def _frame(p: F64) -> tuple[F64, NDArray[np.bool_]]:
     """Three points per row (H, 3, 3) -> the orthonormal frame they span (columns: along p1 - p0, then p2 - p0
     made orthogonal, then their cross product) and whether they span one (not collinear)."""
@@ -107,10 +143,10 @@ def p3p_many(world: F64, rays: F64, imag_tol: float = 1e-6) -> tuple[F64, F64, N
     three points in front of the camera (up to four per triple).
 
     With s_i the distances along the rays, s2 = u s1, s3 = v s1; the law of cosines on the three sides gives u
-    linear in v and a quartic in v, which is built here by polynomial products and solved through its companion
-    matrix (one batched eigenvalue call), then polished by two Newton steps. The pose maps the frame of the world
+    linear in v and a quartic in v, which is built here by polynomial products and solved by Ferrari's method
+    (``quartic_roots``), then polished by two Newton steps. The pose maps the frame of the world
     triple onto that of the camera triple (exact for an exact solution). Replaces a Python loop over OpenCV's
-    AP3P (5,000 calls: 0.3 s of the route's pose stage; this is ~0.04 s), with the same solutions: on 5,000 noisy
+    AP3P (5,000 calls: 0.3 s of the route's pose stage; this is ~0.02 s), with the same solutions: on 5,000 noisy
     random triples the solution nearest the truth had the same error distribution."""
     p1, p2, p3 = world[:, 0], world[:, 1], world[:, 2]
     j1, j2, j3 = rays[:, 0], rays[:, 1], rays[:, 2]
@@ -130,10 +166,8 @@ def p3p_many(world: F64, rays: F64, imag_tol: float = 1e-6) -> tuple[F64, F64, N
         [_pmul(num, den), pad[:, :1]], 1) - cc[:, None] * _pmul(q, dd)
     lead = poly[:, 4]
     ok &= np.abs(lead) > 1e-12 * np.abs(poly).max(1)
-    comp = np.zeros((len(k), 4, 4))
-    comp[:, 1:, :3] = np.eye(3)
-    comp[:, :, 3] = -poly[:, :4] / np.where(ok, lead, 1.0)[:, None]
-    roots = np.linalg.eigvals(comp)
+    with np.errstate(all="ignore"):
+        roots = quartic_roots(np.where(ok[:, None], poly, np.array([0.0, 0.0, 0.0, 0.0, 1.0])))
     real = np.abs(roots.imag) < imag_tol * np.maximum(1.0, np.abs(roots.real))
     v = roots.real
     for _ in range(2):                                                    # Newton on the quartic
