@@ -39,18 +39,6 @@ SETTINGS: dict[str, dict[str, Any]] = {
 }
 
 
-def _distinct(poses: list[np.ndarray], n: int, metres: float = 0.2, degrees: float = 10.0) -> list[np.ndarray]:
-    """The first n poses that differ from every earlier one by > metres or > degrees."""
-    out: list[np.ndarray] = []
-    for t in poses:
-        if all(np.linalg.norm(t[:3, 3] - q[:3, 3]) > metres or np.degrees(np.arccos(np.clip(
-                (np.trace(t[:3, :3] @ q[:3, :3].T) - 1.0) / 2.0, -1.0, 1.0))) > degrees for q in out):
-            out.append(t)
-        if len(out) >= n:
-            break
-    return out
-
-
 def main() -> None:
     import cv2
 
@@ -116,7 +104,7 @@ def main() -> None:
 def multi_candidate(pipe: Any, c: dict[str, Any], colors: np.ndarray, img01: np.ndarray, kk: np.ndarray, n: int,
                     cv2: Any) -> dict[str, Any]:
     """Refine the plan's n best distinct poses; the lowest final cost wins (and whether any was right)."""
-    from service.pipeline.photometric import keep_refined, refine_photometric
+    from service.pipeline.photometric import distinct_poses, keep_refined, refine_photometric
     from service.pipeline.plan_pnp import PLAN_PNP_DEFAULTS, plan_pnp
 
     m = pipe.i2c
@@ -127,7 +115,8 @@ def multi_candidate(pipe: Any, c: dict[str, Any], colors: np.ndarray, img01: np.
     if pp.transformation is None:
         return {"rmse": np.inf, "rre": np.inf, "rte": np.inf, "oracle": False, "time_s": 0.0}
     order = np.argsort(-pp.refined_scores)
-    cands = _distinct([pp.transformation] + [pp.refined[i] for i in order], n)
+    poses = np.concatenate([pp.transformation[None], pp.refined[order]])
+    cands = [poses[i] for i in distinct_poses(poses, n)]
     gt_c = c["gt"].copy()
     gt_c[:3, 3] = c["gt"][:3, 3] + c["gt"][:3, :3] @ cen                  # the centred cloud's frame
     t0 = time.perf_counter()

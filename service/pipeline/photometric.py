@@ -37,8 +37,8 @@ PHOTOMETRIC_DEFAULTS = {"photometric_widths": [160, 320], "photometric_iteration
 # the choice among the PnP's hypotheses (choose_and_refine): score them all by photometric_scores (score_points
 # cloud points, image at score_width), refine the ``candidates`` best distinct ones quickly (quick_points,
 # quick_widths), take the one that explains most, refine it fully. 0 candidates: refine the PnP's own pick only.
-# On 60 development views (bench/i2c_photometric_probe.py --choice) this took route matching from 23 to 33-36
-# right poses; 4 candidates, 2,000 / 5,000 points: see docs/findings.md
+# On 60 development views (bench/i2c_choice_probe.py) this took route matching from 23 to 36 right poses; 1
+# candidate 26, 8 candidates 35 (docs/findings.md)
 CHOICE_DEFAULTS = {"photometric_candidates": 4, "photometric_score_points": 2000, "photometric_score_width": 80,
                    "photometric_quick_points": 5000, "photometric_quick_widths": [160]}
 

@@ -4,7 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.pipeline.photometric import PhotometricResult, keep_refined, refine_photometric
+from service.pipeline.photometric import (PhotometricResult, _affine, _bilinear, choose_and_refine, distinct_poses,
+                                         keep_refined, photometric_scores, refine_photometric)
 from service.pipeline.pose import make_transform
 
 cv2 = pytest.importorskip("cv2")
@@ -98,3 +99,60 @@ def test_matching_status_rule():
     assert matching_status(True, {"kept": True, "explained": 0.8}, 0.7) == "ok"
     assert matching_status(True, {"kept": True, "explained": 0.6}, 0.7) == "uncertain"
     assert matching_status(True, {"kept": False, "explained": None}, 0.7) == "uncertain"
+
+
+# ------------------------------------------------------------------------------------- choosing among hypotheses
+
+def test_scores_rank_the_true_pose_first_and_equal_a_direct_fit(rng):
+    """R^2 of the colour fit: highest at the true pose, lower the further off; and, for one pose, the value a
+    direct fit (bilinear samples, per-channel least squares) gives."""
+    img, cloud, col, gt = wall_scene(rng)
+    poses = np.stack([gt, perturb(gt, 2.0, 0.05), perturb(gt, 6.0, 0.2), perturb(gt, 20.0, 0.6)])
+    pick = rng.choice(len(cloud), 3000, replace=False)
+    sc = photometric_scores(poses, img, K, cloud[pick], col[pick], cv2, width=160)
+    assert sc[0] > 0.9 and np.all(np.diff(sc) < 0)
+    from service.pipeline.photometric import _level
+    lv = _level(img, 160, cv2)
+    k2 = np.array([[K[0, 0] / 2, 0, (K[0, 2] + 0.5) / 2 - 0.5], [0, K[1, 1] / 2, (K[1, 2] + 0.5) / 2 - 0.5], [0, 0, 1]])
+    pc = cloud[pick] @ poses[1][:3, :3].T + poses[1][:3, 3]
+    u, v = k2[0, 0] * pc[:, 0] / pc[:, 2] + k2[0, 2], k2[1, 1] * pc[:, 1] / pc[:, 2] + k2[1, 2]
+    ins = (u >= 0.5) & (u <= 160 - 1.5) & (v >= 0.5) & (v <= 120 - 1.5)
+    obs = _bilinear(lv, u[ins], v[ins]).astype(np.float64)
+    a, b = _affine(obs, col[pick][ins])
+    r2 = 1 - ((obs - a * col[pick][ins] - b) ** 2).sum() / ((obs - obs.mean(0)) ** 2).sum()
+    assert sc[1] == pytest.approx(r2, abs=1e-4)
+
+
+def test_scores_of_a_pose_that_sees_nothing_are_minus_infinity(rng):
+    img, cloud, col, gt = wall_scene(rng)
+    away = gt.copy()
+    away[:3, 3] += np.array([0.0, 0.0, -10.0])                             # the wall behind the camera
+    assert photometric_scores(away[None], img, K, cloud[:2000], col[:2000], cv2)[0] == -np.inf
+
+
+def test_distinct_poses_skip_near_duplicates():
+    t = np.tile(np.eye(4), (4, 1, 1))
+    t[1, :3, 3] = [0.05, 0, 0]                                             # 5 cm from the first: a duplicate
+    t[2, :3, 3] = [0.5, 0, 0]
+    r, _ = cv2.Rodrigues(np.array([[0.0], [np.radians(30.0)], [0.0]]))
+    t[3, :3, :3] = r                                                       # same centre, turned 30 degrees
+    assert distinct_poses(t, 3) == [0, 2, 3]
+    assert distinct_poses(t, 1) == [0]
+    assert distinct_poses(np.concatenate([t, t]), 8) == [0, 2, 3]             # repeats add nothing
+
+
+def test_choice_finds_the_true_pose_among_wrong_hypotheses(rng):
+    """The PnP's pick is 25 cm / 8 degrees off, a second hypothesis is near the truth: the image chooses the
+    second and the answer lands on the truth; with no candidates only the pick is refined (and stays off)."""
+    img, cloud, col, gt = wall_scene(rng)
+    wrong = perturb(gt, 8.0, 0.25)
+    near = perturb(gt, 1.0, 0.03)
+    poses = np.stack([wrong, perturb(gt, -15.0, 0.5), near])
+    ch = choose_and_refine(poses, img, K, cloud, col, cv2, photometric_candidates=3)
+    assert ch.scored == 3 and ch.refined == 3 and ch.chosen_rank == 0     # near scores best
+    np.testing.assert_array_equal(ch.hypothesis, near)
+    assert keep_refined(ch.refinement) and err(ch.refinement.transformation, gt, cloud) < 0.01
+    only = choose_and_refine(poses, img, K, cloud, col, cv2, photometric_candidates=0)
+    assert only.chosen_rank == -1 and only.scored == 0
+    np.testing.assert_array_equal(only.hypothesis, wrong)
+    assert err(only.refinement.transformation if keep_refined(only.refinement) else wrong, gt, cloud) > 0.05
