@@ -233,8 +233,8 @@ class PhotometricRefinement(BaseModel):
     candidates_refined: int = Field(0, description="the best distinct ones refined quickly, to choose between them")
     chosen_rank: int = Field(-1, description="the chosen candidate's rank by that score (0 = best; -1 = no choice, "
                              "the PnP's own pick)")
-    changed_hypothesis: bool = Field(False, description="true when the chosen hypothesis is not the one the PnP "
-                                     "verification picked")
+    changed_hypothesis: bool = Field(False, description="true when the chosen hypothesis is another pose than the "
+                                     "one the PnP verification picked (more than 0.2 m or 10 degrees from it)")
 
 
 class ImageToCloudResponse(BaseModel):

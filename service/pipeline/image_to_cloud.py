@@ -54,7 +54,8 @@ from service.pipeline.sampler import sample
 from service.pipeline.images import Intrinsics
 from service.pipeline.manifest import ModelManifest
 from service.pipeline.mono_depth import MonoDepthModel
-from service.pipeline.photometric import CHOICE_DEFAULTS, PHOTOMETRIC_DEFAULTS, choose_and_refine, keep_refined
+from service.pipeline.photometric import (CHOICE_DEFAULTS, PHOTOMETRIC_DEFAULTS, choose_and_refine, distinct_poses,
+                                         keep_refined)
 from service.pipeline.plan_pnp import PLAN_PNP_DEFAULTS, plan_pnp
 from service.pipeline.pose import fitness_rmse, make_transform, rigid_inverse, scale_icp
 from service.pipeline.preprocess import voxel_downsample
@@ -671,7 +672,7 @@ class ImageToCloudPipeline:
                      "explained": pr.explained if kept else None, "visible_points": pr.visible,
                      **_motion(ch.hypothesis, t_c), "hypotheses_scored": ch.scored,
                      "candidates_refined": ch.refined, "chosen_rank": ch.chosen_rank,
-                     "changed_hypothesis": bool(not np.allclose(ch.hypothesis, poses[0]))}
+                     "changed_hypothesis": len(distinct_poses(np.stack([poses[0], ch.hypothesis]), 2)) == 2}
             ms["photometric"] = round((time.perf_counter() - t1) * 1000.0, 2)
         t_c2cam = t_c @ make_transform(np.eye(3), -c) if t_c is not None else np.eye(4)   # un-centre the cloud
         cloud_idx = _input_index(ci, corr[:, 1], cKDTree(ci.points_f))     # superpoint -> an uploaded point
