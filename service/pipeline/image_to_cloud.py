@@ -56,7 +56,7 @@ from service.pipeline.manifest import ModelManifest
 from service.pipeline.mono_depth import MonoDepthModel
 from service.pipeline.photometric import (CHOICE_DEFAULTS, PHOTOMETRIC_DEFAULTS, choose_and_refine, distinct_poses,
                                          keep_refined)
-from service.pipeline.plan_pnp import PLAN_PNP_DEFAULTS, plan_pnp
+from service.pipeline.plan_pnp import PLAN_PNP_DEFAULTS, associate, plan_pnp
 from service.pipeline.pose import fitness_rmse, make_transform, rigid_inverse, scale_icp
 from service.pipeline.preprocess import voxel_downsample
 from service.pipeline.preprocess import CloudInputs
@@ -636,6 +636,7 @@ class ImageToCloudPipeline:
         best: tuple[float, F64 | None, F64] = (-1.0, None, np.zeros((0, 3)))
         cv2 = _cv2() if cfg["method"] == "plan" else None
         hyps: list[F64] = []                                               # every chain's refined hypotheses
+        best_plan = mp.plans[0]                                            # the plan of the best chain
         for kk, plan in enumerate(mp.plans):
             tick("pose", kk, k_hyp)
             if cv2 is not None:                                            # method "plan"
@@ -653,7 +654,7 @@ class ImageToCloudPipeline:
                 score = float(mask.sum())
             score = score if t_c is not None else 0.0
             if score > best[0]:
-                best = (score, t_c, corr)
+                best, best_plan = (score, t_c, corr), plan
         _, t_c, corr = best
         registered = t_c is not None
         photo: dict[str, Any] | None = None
@@ -673,6 +674,9 @@ class ImageToCloudPipeline:
                      **_motion(ch.hypothesis, t_c), "hypotheses_scored": ch.scored,
                      "candidates_refined": ch.refined, "chosen_rank": ch.chosen_rank,
                      "changed_hypothesis": len(distinct_poses(np.stack([poses[0], ch.hypothesis]), 2)) == 2}
+            if photo["changed_hypothesis"] or kept:                       # the answer's own correspondences
+                corr = associate(best_plan, t_c, pix_full, sp, k.matrix(), thr, int(cfg["score_top"]),
+                                 float(cfg["sigma_frac"]))
             ms["photometric"] = round((time.perf_counter() - t1) * 1000.0, 2)
         t_c2cam = t_c @ make_transform(np.eye(3), -c) if t_c is not None else np.eye(4)   # un-centre the cloud
         cloud_idx = _input_index(ci, corr[:, 1], cKDTree(ci.points_f))     # superpoint -> an uploaded point

@@ -267,6 +267,18 @@ def plan_support(rs: F64, ts: F64, heavy: tuple[NDArray[np.int64], F64], pixels:
     return scores, best
 
 
+def associate(plan: NDArray[np.floating], transformation: F64, pixels: F64, points: F64, kk: F64,
+              threshold_px: float, score_top: int = 8, sigma_frac: float = 0.5) -> F64:
+    """The plan's correspondences under a given pose -> (P, 3) [patch, superpoint, mass]: each patch takes the
+    one of its ``score_top`` heaviest superpoints that best supports the pose (what plan_pnp's winner gets)."""
+    plan = np.asarray(plan, np.float64)
+    heavy = heaviest(plan, score_top)
+    sigma = max(1e-6, float(sigma_frac) * float(threshold_px))
+    _, best = plan_support(transformation[None, :3, :3], transformation[None, :3, 3], heavy, pixels, points, kk, sigma)
+    rows = np.arange(plan.shape[0])
+    return np.stack([rows, best[0], plan[rows, best[0]]], 1).astype(np.float64)
+
+
 def _so3_exp(w: F64) -> F64:
     """Rotation vectors (H, 3) -> rotation matrices (H, 3, 3) (Rodrigues)."""
     th = np.linalg.norm(w, axis=1)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from service.pipeline.image_to_cloud import project, reprojection_errors
-from service.pipeline.plan_pnp import (candidates, draw_triples, heaviest, inlier_mask, p3p_many, plan_pnp,
+from service.pipeline.plan_pnp import (associate, candidates, draw_triples, heaviest, inlier_mask, p3p_many, plan_pnp,
                                        plan_support, refine_many, reprojection_many)
 from service.pipeline.pose import make_transform
 from tests.conftest import random_rigid
@@ -169,6 +169,18 @@ def test_plan_pnp_finds_the_pose_where_the_heaviest_matches_are_mostly_wrong(rng
     assert (e[~good] < 4.0).mean() > 0.5
     again = plan_pnp(plan, pix, sp, K160.matrix(), 4.0, seed=3, cv2=cv2, hypotheses=3000)
     np.testing.assert_array_equal(again.transformation, r.transformation)   # same seed, same answer
+
+
+def test_associate_takes_each_patchs_superpoint_that_fits_the_pose(rng):
+    """Under the true pose every right patch gets its true superpoint, although a decoy holds 40 % of its mass;
+    the mass column is the plan's."""
+    sp, t, pix, plan, good = scene(rng)
+    corr = associate(plan, t, pix, sp, K160.matrix(), 4.0)
+    j = corr[:, 1].astype(int)
+    err = reprojection_many(t[None, :3, :3], t[None, :3, 3], sp[j], pix, K160.matrix())[0]
+    assert corr.shape == (len(pix), 3) and np.array_equal(corr[:, 0], np.arange(len(pix)))
+    assert (err[good] < 2.0).all()
+    np.testing.assert_array_equal(corr[:, 2], plan[np.arange(len(pix)), j])
 
 
 @pytest.mark.parametrize("shape", [(2, 50), (50, 2), (0, 10)])
