@@ -53,6 +53,15 @@ def pyplot() -> Any | None:
     return plt
 
 
+def summary_axes(results: dict[str, Any], figsize: tuple[float, float] = (8, 3.6)) -> tuple[Any, ...] | None:
+    """For a plot of ``results["summary"]``: (figure, axes, summary, its names), or None without matplotlib."""
+    plt = pyplot()
+    if plt is None:
+        return None
+    fig, ax = plt.subplots(figsize=figsize)
+    return fig, ax, results["summary"], list(results["summary"])
+
+
 def recall_bars(ax: Any, results: dict[str, Any]) -> None:
     """On ``ax``: results["splits"][split][method]["recall"] as grouped bars (%), one group per split."""
     import numpy as np

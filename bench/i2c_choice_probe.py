@@ -26,7 +26,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.common import load_average, machine, pyplot, write_results  # noqa: E402
+from bench.common import load_average, machine, summary_axes, write_results  # noqa: E402
 from bench.image_to_cloud import pose_errors, synthetic_cases  # noqa: E402
 
 DEV_SEEDS = range(99_200, 99_400)
@@ -101,12 +101,10 @@ def main() -> None:
 
 
 def plot(results: dict[str, Any], path: Path) -> None:
-    plt = pyplot()
-    if plt is None:
+    got = summary_axes(results)
+    if got is None:
         return
-    s = results["summary"]
-    names = list(s)
-    fig, ax = plt.subplots(figsize=(8, 3.6))
+    fig, ax, s, names = got
     x = np.arange(len(names))
     ax.bar(x - 0.2, [100.0 * s[n]["recall"] for n in names], 0.4, color="tab:blue", label="right (RMSE < 0.1 m)")
     ax.bar(x + 0.2, [100.0 * s[n]["status_ok_right"] / max(1, s[n]["views"]) for n in names], 0.4,

@@ -26,7 +26,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.common import load_average, machine, pyplot, write_results  # noqa: E402
+from bench.common import load_average, machine, summary_axes, write_results  # noqa: E402
 from bench.image_to_cloud import pose_errors, synthetic_cases  # noqa: E402
 
 DEV_SEEDS = range(99_200, 99_400)
@@ -133,12 +133,10 @@ def multi_candidate(pipe: Any, c: dict[str, Any], colors: np.ndarray, img01: np.
 
 
 def plot(results: dict[str, Any], path: Path) -> None:
-    plt = pyplot()
-    if plt is None:
+    got = summary_axes(results)
+    if got is None:
         return
-    s = results["summary"]
-    names = list(s)
-    fig, ax = plt.subplots(figsize=(8, 3.6))
+    fig, ax, s, names = got
     ax.bar(range(len(names)), [100.0 * s[n]["recall"] for n in names], color="tab:blue")
     if "multi" in s:
         ax.scatter([names.index("multi")], [100.0 * s["multi"]["oracle_registered"] / max(1, s["multi"]["views"])],
