@@ -36,6 +36,10 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "candidates_1": {"photometric_candidates": 1},
     "candidates_8": {"photometric_candidates": 8},
     "hypotheses_20000": {"hypotheses": 20000, "keep": 600},
+    # a second patch grid offset by half a patch (4 of the model's 8-pixel stride): another backbone pass and
+    # plan, whose hypotheses join the pool the photometric choice picks from
+    "shifts_2": {"grid_shifts": [[0, 0], [4, 4]]},
+    "shifts_2_h5000": {"grid_shifts": [[0, 0], [4, 4]], "hypotheses": 5000, "keep": 300},
 }
 
 

@@ -253,7 +253,8 @@ class ImageToCloudResponse(BaseModel):
         None, description="route matching with a coloured cloud: the photometric refinement of the PnP pose")
     num_chains: int | None = Field(None, description="route matching: the DDIM chains whose plans were solved; "
                                    "fewer than num_hypotheses when a chain repeated an earlier one's plan (at S = 1 "
-                                   "every chain gives the same plan, so one is solved)")
+                                   "every chain gives the same plan, so one is solved); with pose.grid_shifts, "
+                                   "the chains of every patch grid")
     registered: bool = Field(..., description="false when no pose was found (RGB only: PnP had < 6 inliers); the "
                              "transformation is then the identity")
     correspondences: list[tuple[float, float, int, float, float]] = Field(

@@ -79,7 +79,8 @@ REPEAT_TOLERANCE = 1e-4
 # visible points, else "uncertain" (not calibrated into a probability; bench/i2c_photometric_probe.py)
 PNP_DEFAULTS = {"method": "plan", "min_confidence": 0.05, "reprojection_px": 8.0, "ransac_iterations": 2000,
                 "refine_iterations": 10, **PLAN_PNP_DEFAULTS, "photometric": True, **PHOTOMETRIC_DEFAULTS,
-                **CHOICE_DEFAULTS, "ok_explained": 0.7}
+                **CHOICE_DEFAULTS, "ok_explained": 0.7,
+                "grid_shifts": [[0, 0]]}    # patch-grid offsets (model-input pixels): one backbone + plans each
 PNP_METHODS = ("plan", "ransac")
 BACKBONE_INPUTS = ("image", "img_pixels", "cloud_patch_feats", "cloud_point_feats", "cloud_points_c",
                    "cloud_normals_c")                                    # export/export_i2c.py's graph contract
@@ -314,15 +315,33 @@ def matching_status(registered: bool, photometric: dict[str, Any] | None, ok_exp
 class MatchingPlans:
     """Route matching's plans and what they refer to."""
 
-    plans: list[NDArray[np.float32]]     # (P, M) final x0 of each DDIM chain
+    plans: list[NDArray[np.float32]]     # (P, M) final x0 of each DDIM chain (of every grid shift)
     num_steps: int
     cloud_inputs: CloudInputs            # of the re-centred cloud
     centre: F64                          # (3,) what was subtracted from the uploaded cloud
-    pixels: F64                          # (P, 2) patch centres in the uploaded image's pixels
+    pixels: F64                          # (P, 2) patch centres in the uploaded image's pixels (first grid)
     threshold_px: float                  # pose.reprojection_px in the uploaded image's pixels
+    plan_pixels: list[F64] = field(default_factory=list)   # each plan's patch centres (its grid's)
+
+    def __post_init__(self) -> None:
+        if not self.plan_pixels:
+            self.plan_pixels = [self.pixels] * len(self.plans)
 
 
 # ------------------------------------------------------------------------------------------------- i2c model
+
+def grid_shifts(shifts: Any, stride: int) -> list[tuple[float, float]]:
+    """The manifest's ``pose.grid_shifts``, checked: a non-empty list of [dx, dy] patch-grid offsets in
+    model-input pixels, each at most the stride (a larger offset is another patch's grid)."""
+    def number(v: Any) -> bool:
+        return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and abs(v) <= stride
+
+    if not (isinstance(shifts, list) and shifts
+            and all(isinstance(d, (list, tuple)) and len(d) == 2 and all(map(number, d)) for d in shifts)):
+        raise ModelContractError(f"i2c manifest: pose.grid_shifts {shifts!r}: a non-empty list of [dx, dy] offsets "
+                                 f"of at most the stride ({stride}) in model-input pixels")
+    return [(float(a), float(b)) for a, b in shifts]
+
 
 class I2CModel:
     """The learned RGB-only model (variant "i2c"): manifest + two contract-checked graphs."""
@@ -352,6 +371,7 @@ class I2CModel:
         self.pose_cfg = {**PNP_DEFAULTS, **self.config.get("pose", {})}
         if self.pose_cfg["method"] not in PNP_METHODS:
             raise ModelContractError(f"i2c manifest: pose.method {self.pose_cfg['method']!r}, not one of {PNP_METHODS}")
+        grid_shifts(self.pose_cfg["grid_shifts"], self.stride)            # a bad one fails at load, not per request
 
     @classmethod
     def load(cls, model_dir: Path | str, threads: int = 2) -> "I2CModel":
@@ -604,17 +624,31 @@ class ImageToCloudPipeline:
         c = cloud.mean(0)                                                  # re-centre before float32 work
         ci = prepare_checked(cloud - c, m.config["preprocess"], "cloud", colors if m.needs_color else None)
         iw, ih = m.input_size(w, h)
-        small = image if (iw, ih) == (w, h) else \
-            np.asarray(Image.fromarray(image).resize((iw, ih), Image.Resampling.BILINEAR), dtype=np.uint8)
         sx, sy = iw / w, ih / h
         pix_small = patch_grid(iw, ih, m.stride)
+        shifts = grid_shifts(m.pose_cfg["grid_shifts"], m.stride)        # pose_cfg may be changed after load
+        pad = int(math.ceil(max(max(abs(a) / sx, abs(b) / sy) for a, b in shifts)))
+        src = Image.fromarray(np.pad(image, ((pad, pad), (pad, pad), (0, 0)), mode="edge") if pad else image)
         ms["preprocess"] = round((time.perf_counter() - t0) * 1000.0, 2)
-        plans, steps, t_ms = m.plans(small.astype(np.float32) / 255.0, pix_small, ci, num_steps, seed,
-                                     num_hypotheses, tick)
-        ms.update(t_ms)
-        pix_full = np.stack([(pix_small[:, 0] + 0.5) / sx - 0.5, (pix_small[:, 1] + 0.5) / sy - 0.5], 1)
         thr = float(m.pose_cfg["reprojection_px"]) / sx                   # one training-size patch, in our pixels
-        return MatchingPlans(plans, steps, ci, c, pix_full, thr)
+        plans: list[NDArray[np.float32]] = []
+        plan_pixels: list[F64] = []
+        steps = 0
+        for dx, dy in shifts:                          # the same image under a patch grid offset by (dx, dy)
+            ox, oy = dx / sx, dy / sy                  # the offset in uploaded-image pixels
+            if (iw, ih) == (w, h) and ox == oy == 0.0:
+                small = image
+            else:
+                box = (pad + ox, pad + oy, pad + ox + w, pad + oy + h)
+                small = np.asarray(src.resize((iw, ih), Image.Resampling.BILINEAR, box=box), dtype=np.uint8)
+            got, steps, t_ms = m.plans(small.astype(np.float32) / 255.0, pix_small, ci, num_steps, seed,
+                                       num_hypotheses, tick)
+            for key, v in t_ms.items():
+                ms[key] = round(ms.get(key, 0.0) + v, 2)
+            pix = np.stack([(pix_small[:, 0] + 0.5) / sx - 0.5 + ox, (pix_small[:, 1] + 0.5) / sy - 0.5 + oy], 1)
+            plans += got
+            plan_pixels += [pix] * len(got)
+        return MatchingPlans(plans, steps, ci, c, plan_pixels[0], thr, plan_pixels)
 
     def _rgb(self, image: NDArray[np.uint8], cloud: F64, k: Intrinsics, num_steps: int | None, seed: int,
              num_hypotheses: int, tick: Progress, colors: NDArray[np.floating] | None = None) -> ImageToCloudResult:
@@ -628,7 +662,7 @@ class ImageToCloudPipeline:
         ms: dict[str, float] = {}
         k_hyp = max(1, int(num_hypotheses))
         mp = self.matching_plans(image, cloud, colors, num_steps, seed, k_hyp, tick, ms)
-        ci, c, pix_full, thr = mp.cloud_inputs, mp.centre, mp.pixels, mp.threshold_px
+        ci, c, thr = mp.cloud_inputs, mp.centre, mp.threshold_px
         tick("pose", 0, k_hyp)
         t0 = time.perf_counter()
         cfg = m.pose_cfg
@@ -636,11 +670,11 @@ class ImageToCloudPipeline:
         best: tuple[float, F64 | None, F64] = (-1.0, None, np.zeros((0, 3)))
         cv2 = _cv2() if cfg["method"] == "plan" else None
         hyps: list[F64] = []                                               # every chain's refined hypotheses
-        best_plan = mp.plans[0]                                            # the plan of the best chain
-        for kk, plan in enumerate(mp.plans):
-            tick("pose", kk, k_hyp)
+        best_plan, pix_full = mp.plans[0], mp.plan_pixels[0]               # the best chain's plan and grid
+        for kk, (plan, pix) in enumerate(zip(mp.plans, mp.plan_pixels)):
+            tick("pose", kk, len(mp.plans))
             if cv2 is not None:                                            # method "plan"
-                pp = plan_pnp(plan, pix_full, sp, k.matrix(), thr, seed + kk, cv2,
+                pp = plan_pnp(plan, pix, sp, k.matrix(), thr, seed + kk, cv2,
                               **{key: cfg[key] for key in PLAN_PNP_DEFAULTS})
                 t_c, corr, score = pp.transformation, pp.correspondences, pp.score
                 if t_c is None:
@@ -650,11 +684,11 @@ class ImageToCloudPipeline:
             else:                                                          # method "ransac" (or no OpenCV)
                 corr = mutual_max(plan, float(cfg["min_confidence"]))
                 i, j = corr[:, 0].astype(np.int64), corr[:, 1].astype(np.int64)
-                t_c, mask = solve_pnp(pix_full[i], sp[j], k, thr, int(cfg["ransac_iterations"]), seed + kk)
+                t_c, mask = solve_pnp(pix[i], sp[j], k, thr, int(cfg["ransac_iterations"]), seed + kk)
                 score = float(mask.sum())
             score = score if t_c is not None else 0.0
             if score > best[0]:
-                best, best_plan = (score, t_c, corr), plan
+                best, best_plan, pix_full = (score, t_c, corr), plan, pix
         _, t_c, corr = best
         registered = t_c is not None
         photo: dict[str, Any] | None = None

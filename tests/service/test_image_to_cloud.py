@@ -412,3 +412,36 @@ def test_rgbd_second_look_is_passed_to_the_rigid_pipeline_only_when_switched_on(
         with pytest.raises(RuntimeError, match="stop here"):
             pipe._lifted_register(img, pts, k, pts, pix, None, 0, 3, True, None, lambda *a: None, None, {}, 0.0, None)
     assert seen == [False, True]
+
+
+def test_grid_shifts_give_each_plan_its_own_patch_centres(sample):
+    """pose.grid_shifts: one backbone pass per patch-grid offset; each plan carries the patch centres of its
+    grid (offset by the shift, in the uploaded image's pixels), and the unshifted grid is the default."""
+    from service.pipeline.image_to_cloud import I2CModel
+    m = I2CModel.load(GOLDEN_I2C, 1)
+    pipe = ImageToCloudPipeline(None, m)
+    assert m.pose_cfg["grid_shifts"] == [[0, 0]]
+    w, h = sample.image.shape[1], sample.image.shape[0]
+    one = pipe.matching_plans(sample.image, sample.cloud, None, 1, 0, 1, lambda *a: None, {})
+    m.pose_cfg = {**m.pose_cfg, "grid_shifts": [[0, 0], [4, 4]]}
+    ms: dict[str, float] = {}
+    two = pipe.matching_plans(sample.image, sample.cloud, None, 1, 0, 1, lambda *a: None, ms)
+    assert len(one.plans) == 1 and len(two.plans) == 2 and len(two.plan_pixels) == 2
+    np.testing.assert_array_equal(two.plans[0], one.plans[0])          # the unshifted grid is unchanged
+    np.testing.assert_allclose(two.plan_pixels[0], one.pixels)
+    sx = m.input_size(w, h)[0] / w
+    np.testing.assert_allclose(two.plan_pixels[1] - two.plan_pixels[0], 4.0 / sx)
+    assert not np.array_equal(two.plans[1], two.plans[0])              # another grid, another plan
+    assert ms["backbone"] > 0 and ms["denoise"] > 0
+    k = Intrinsics(*(float(v) for v in (sample.K[0, 0], sample.K[1, 1], sample.K[0, 2], sample.K[1, 2])))
+    r = pipe._rgb(sample.image, sample.cloud, k, 1, 0, 1, lambda *a: None)
+    assert r.num_chains == 2 and r.transformation.shape == (4, 4)
+
+
+@pytest.mark.parametrize("shifts", [[], [[0]], [[0, 0], [9, 0]], "0,0", [[0, True]], [[0, float("nan")]], None])
+def test_a_malformed_grid_shift_is_a_contract_error(shifts):
+    from service.errors import ModelContractError
+    from service.pipeline.image_to_cloud import grid_shifts
+    with pytest.raises(ModelContractError, match="grid_shifts"):
+        grid_shifts(shifts, 8)
+    assert grid_shifts([[0, 0], [4, -4.5]], 8) == [(0.0, 0.0), (4.0, -4.5)]
