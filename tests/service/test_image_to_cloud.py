@@ -445,3 +445,16 @@ def test_a_malformed_grid_shift_is_a_contract_error(shifts):
     with pytest.raises(ModelContractError, match="grid_shifts"):
         grid_shifts(shifts, 8)
     assert grid_shifts([[0, 0], [4, -4.5]], 8) == [(0.0, 0.0), (4.0, -4.5)]
+
+
+@pytest.mark.parametrize("route", ["rgbd", "matching"])
+def test_the_same_request_gives_the_same_answer(client, sample, route):
+    """A repeated request (same seed) is answered identically, with and without the depth map."""
+    kw = {"depth": False, "rgb_route": "matching", "num_steps": 2} if route == "matching" else {}
+    a, b = (post(client, sample, num_hypotheses=2, seed=3, **kw) for _ in range(2))
+    assert a.status_code == b.status_code == 200, a.text
+    ja, jb = a.json(), b.json()
+    assert ja["route"] == route
+    np.testing.assert_array_equal(ja["transformation"], jb["transformation"])
+    np.testing.assert_array_equal(ja["correspondences"], jb["correspondences"])
+    assert ja.get("status") == jb.get("status") and ja["num_inliers"] == jb["num_inliers"]
