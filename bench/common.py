@@ -78,10 +78,29 @@ def recall_bars(ax: Any, results: dict[str, Any]) -> None:
     ax.set_ylim(0, 105)
 
 
+PACKAGES = ("numpy", "scipy", "onnxruntime", "opencv-python-headless", "open3d", "torch", "Pillow")
+
+
+def package_versions() -> dict[str, str]:
+    """The installed versions of the packages a result depends on (those installed): small numeric differences
+    between installs move RANSAC and ICP answers, so every results file records them (``meta.packages``)."""
+    from importlib import metadata
+
+    got = {}
+    for name in PACKAGES:
+        try:
+            got[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            pass
+    return got
+
+
 def write_results(results: dict[str, Any], out: Path,
                   plot: Callable[[dict[str, Any], Path], None] | None = None) -> None:
     """``out`` (JSON) and, beside it, the plot (when given) as ``out`` with a .png suffix."""
     out.parent.mkdir(parents=True, exist_ok=True)
+    if isinstance(results.get("meta"), dict):
+        results["meta"].setdefault("packages", package_versions())
     out.write_text(json.dumps(results, indent=1) + "\n")
     if plot is None:
         print(f"wrote {out}")
