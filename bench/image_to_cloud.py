@@ -288,7 +288,12 @@ def run_diffreg(client: Any, use_depth: bool, num_hypotheses: int | None, rgb_ro
                 "ir": pixel_inlier_ratio(rows, case), "reproj_px": body.get("reprojection_error_px"),
                 "num_inliers": body["num_inliers"], "registered": body["registered"],
                 "scale": body.get("depth_scale_correction"), "status": body.get("status"),
-                "timings_ms": body["timings_ms"]}
+                "timings_ms": body["timings_ms"],
+                # route matching: what the status rule reads (explained) and what the choice did, so the rule can
+                # be re-tuned from a results file
+                **({"photometric": {k: body["photometric_refinement"].get(k) for k in
+                                    ("kept", "explained", "chosen_rank", "changed_hypothesis")}}
+                   if body.get("photometric_refinement") else {})}
     return run
 
 
