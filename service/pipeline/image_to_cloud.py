@@ -54,8 +54,9 @@ from service.pipeline.sampler import sample
 from service.pipeline.images import Intrinsics
 from service.pipeline.manifest import ModelManifest
 from service.pipeline.mono_depth import MonoDepthModel
-from service.pipeline.photometric import (CHOICE_DEFAULTS, PHOTOMETRIC_DEFAULTS, choose_and_refine, distinct_poses,
-                                         keep_refined)
+from service.pipeline.hypotheses import agrees
+from service.pipeline.photometric import (CHOICE_DEFAULTS, DISTINCT_DEG, DISTINCT_M, PHOTOMETRIC_DEFAULTS,
+                                         camera_motion, choose_and_refine, keep_refined)
 from service.pipeline.plan_pnp import PLAN_PNP_DEFAULTS, associate, plan_pnp
 from service.pipeline.pose import fitness_rmse, make_transform, rigid_inverse, scale_icp
 from service.pipeline.preprocess import voxel_downsample
@@ -293,13 +294,6 @@ def _finish(t: F64, k: Intrinsics, pixels: F64, cloud_idx: NDArray[np.int64], co
     return rows, int(inl.sum()), float(np.median(err[inl])) if inl.any() else None
 
 
-def _motion(a: F64, b: F64) -> dict[str, float]:
-    """How far pose b's camera is from pose a's (T_cloud_to_camera each): moved (centre distance), turned_deg."""
-    dr = b[:3, :3] @ a[:3, :3].T
-    ang = float(np.degrees(np.arccos(np.clip((np.trace(dr) - 1.0) / 2.0, -1.0, 1.0))))
-    return {"moved": float(np.linalg.norm(b[:3, :3].T @ b[:3, 3] - a[:3, :3].T @ a[:3, 3])), "turned_deg": ang}
-
-
 def matching_status(registered: bool, photometric: dict[str, Any] | None, ok_explained: float) -> str:
     """Route matching's status: failed without a pose; ok when the photometric refinement was kept and the
     cloud's colours explain at least ``ok_explained`` of the image's colour variation where the pose sees the
@@ -319,13 +313,13 @@ class MatchingPlans:
     num_steps: int
     cloud_inputs: CloudInputs            # of the re-centred cloud
     centre: F64                          # (3,) what was subtracted from the uploaded cloud
-    pixels: F64                          # (P, 2) patch centres in the uploaded image's pixels (first grid)
+    plan_pixels: list[F64]               # each plan's (P, 2) patch centres (its grid's), uploaded image's pixels
     threshold_px: float                  # pose.reprojection_px in the uploaded image's pixels
-    plan_pixels: list[F64] = field(default_factory=list)   # each plan's patch centres (its grid's)
 
-    def __post_init__(self) -> None:
-        if not self.plan_pixels:
-            self.plan_pixels = [self.pixels] * len(self.plans)
+    @property
+    def pixels(self) -> F64:
+        """The first (unshifted) grid's patch centres: those of plans[0]."""
+        return self.plan_pixels[0]
 
 
 # ------------------------------------------------------------------------------------------------- i2c model
@@ -648,7 +642,7 @@ class ImageToCloudPipeline:
             pix = np.stack([(pix_small[:, 0] + 0.5) / sx - 0.5 + ox, (pix_small[:, 1] + 0.5) / sy - 0.5 + oy], 1)
             plans += got
             plan_pixels += [pix] * len(got)
-        return MatchingPlans(plans, steps, ci, c, plan_pixels[0], thr, plan_pixels)
+        return MatchingPlans(plans, steps, ci, c, plan_pixels, thr)
 
     def _rgb(self, image: NDArray[np.uint8], cloud: F64, k: Intrinsics, num_steps: int | None, seed: int,
              num_hypotheses: int, tick: Progress, colors: NDArray[np.floating] | None = None) -> ImageToCloudResult:
@@ -663,7 +657,7 @@ class ImageToCloudPipeline:
         k_hyp = max(1, int(num_hypotheses))
         mp = self.matching_plans(image, cloud, colors, num_steps, seed, k_hyp, tick, ms)
         ci, c, thr = mp.cloud_inputs, mp.centre, mp.threshold_px
-        tick("pose", 0, k_hyp)
+        tick("pose", 0, len(mp.plans))
         t0 = time.perf_counter()
         cfg = m.pose_cfg
         sp = ci.points_c.astype(np.float64)                                # centred cloud frame
@@ -703,11 +697,12 @@ class ImageToCloudPipeline:
             pr = ch.refinement
             kept = keep_refined(pr)
             t_c = pr.transformation if kept else ch.start
+            moved, turned = camera_motion(ch.hypothesis, t_c)
             photo = {"kept": kept, "cost_before": pr.cost_before, "cost_after": pr.cost_after,
                      "explained": pr.explained if kept else None, "visible_points": pr.visible,
-                     **_motion(ch.hypothesis, t_c), "hypotheses_scored": ch.scored,
+                     "moved": moved, "turned_deg": turned, "hypotheses_scored": ch.scored,
                      "candidates_refined": ch.refined, "chosen_rank": ch.chosen_rank,
-                     "changed_hypothesis": len(distinct_poses(np.stack([poses[0], ch.hypothesis]), 2)) == 2}
+                     "changed_hypothesis": not agrees(poses[0], ch.hypothesis, DISTINCT_DEG, DISTINCT_M)}
             if photo["changed_hypothesis"] or kept:                       # the answer's own correspondences
                 corr = associate(best_plan, t_c, pix_full, sp, k.matrix(), thr, int(cfg["score_top"]),
                                  float(cfg["sigma_frac"]))

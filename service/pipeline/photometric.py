@@ -26,6 +26,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from service.pipeline.hypotheses import agrees, pose_distance
+
 F64 = NDArray[np.float64]
 
 # levels: the pyramid's widths in pixels, coarse to fine (never above the image's own); 160 is the i2c model's
@@ -39,6 +41,7 @@ PHOTOMETRIC_DEFAULTS = {"photometric_widths": [160, 320], "photometric_iteration
 # quick_widths), take the one that explains most, refine it fully. 0 candidates: refine the PnP's own pick only.
 # On 60 development views (bench/i2c_choice_probe.py) this took route matching from 23 to 36 right poses; 1
 # candidate 26, 8 candidates 35 (docs/findings.md)
+DISTINCT_M, DISTINCT_DEG = 0.2, 10.0     # poses closer than this in translation and rotation count as one
 CHOICE_DEFAULTS = {"photometric_candidates": 4, "photometric_score_points": 2000, "photometric_score_width": 80,
                    "photometric_quick_points": 5000, "photometric_quick_widths": [160]}
 
@@ -234,12 +237,15 @@ def refine_photometric(t_cloud_to_camera: F64, image01: NDArray[np.float32], k: 
                 break
         if li == len(levels) - 1:
             after, n_vis, explained = _final(t, pts, col, img, kl, photometric_huber)
-    dr = t[:3, :3] @ t0[:3, :3].T
-    ang = float(np.degrees(np.arccos(np.clip((np.trace(dr) - 1.0) / 2.0, -1.0, 1.0))))
-    c_old = -t0[:3, :3].T @ t0[:3, 3]
-    c_new = -t[:3, :3].T @ t[:3, 3]
     return PhotometricResult(t, float(before), float(after), int(n_vis), int(n_before), float(explained),
-                             float(np.linalg.norm(c_new - c_old)), ang)
+                             *camera_motion(t0, t))
+
+
+def camera_motion(a: F64, b: F64) -> tuple[float, float]:
+    """How far pose b's camera is from pose a's (T_cloud_to_camera each): (distance between the camera centres,
+    rotation angle in degrees)."""
+    moved = float(np.linalg.norm(b[:3, :3].T @ b[:3, 3] - a[:3, :3].T @ a[:3, 3]))
+    return moved, pose_distance(a, b)[0]
 
 
 def photometric_scores(poses: F64, image01: NDArray[np.float32], k: F64, points: F64, colors: F64, cv2: Any,
@@ -297,13 +303,12 @@ def photometric_scores(poses: F64, image01: NDArray[np.float32], k: F64, points:
     return out
 
 
-def distinct_poses(poses: F64, n: int, metres: float = 0.2, degrees: float = 10.0) -> list[int]:
+def distinct_poses(poses: F64, n: int, metres: float = DISTINCT_M, degrees: float = DISTINCT_DEG) -> list[int]:
     """Indices of the first n poses (H, 4, 4), in the given order, that differ from every earlier chosen one by
-    more than ``metres`` in translation or ``degrees`` in rotation."""
+    more than ``metres`` in translation or ``degrees`` in rotation (do not ``agree`` with it)."""
     out: list[int] = []
     for i, t in enumerate(poses):
-        if all(np.linalg.norm(t[:3, 3] - poses[j][:3, 3]) > metres or np.degrees(np.arccos(np.clip(
-                (np.trace(t[:3, :3] @ poses[j][:3, :3].T) - 1.0) / 2.0, -1.0, 1.0))) > degrees for j in out):
+        if not any(agrees(t, poses[j], degrees, metres) for j in out):
             out.append(i)
         if len(out) >= n:
             break
