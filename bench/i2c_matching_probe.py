@@ -4,6 +4,9 @@
         --checkpoint models/checkpoints/diffreg-i2c-0.2.0.pt --samples 60
     python bench/i2c_matching_probe.py --checkpoint models/checkpoints/diffreg-i2c-0.2.0.pt \
         --checkpoint models/checkpoints/diffreg-i2c-0.2.1.pt --samples 60 --out bench/results/i2c_matching_probe-0.2.1.json
+    python bench/i2c_matching_probe.py --checkpoint models/checkpoints/diffreg-i2c-0.2.1.pt \
+        --checkpoint models/checkpoints/diffreg-i2c-0.2.2.pt --checkpoint models/checkpoints/diffreg-i2c-0.2.3.pt \
+        --samples 60 --out bench/results/i2c_matching_probe-0.2.3.json
         # -> bench/results/i2c_matching_probe.json and .png
 
 For each i2c checkpoint (torch, S = 1 DDIM step, x_T seeded as in training's validation), on development

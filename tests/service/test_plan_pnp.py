@@ -246,7 +246,7 @@ def test_i2c_chains_stop_when_a_plan_repeats(reads_noise, monkeypatch):
 
 # ------------------------------------------------------------------------------------- trained i2c, end to end
 
-TRAINED_I2C = GOLDEN_I2C.parents[2] / "artifacts" / "diffreg-i2c-0.2.1"
+TRAINED_I2C = GOLDEN_I2C.parents[2] / "artifacts" / "diffreg-i2c-0.2.3"
 
 
 @pytest.fixture(scope="module")
