@@ -54,7 +54,7 @@ train-i2c: install-dev            ## mode=image_to_cloud RGB-only model: 3,000 r
 	$(BIN)/python -m models.train_i2c --threads 1 --steps 6000 --samples 3000 --nce-weight 1.0 --aux-weight 1.0 \
 	  --val-every 1500 --ckpt-every 250 --overwrite
 
-train-i2c-color: install-dev      ## RGB-only colour model 0.2.3: 0.1.0 plus a cloud-colour encoder; 3,000, 6,000, 9,000 steps on 3,000 samples, 9,000 on 6,000, 9,000 on 9,000
+train-i2c-color: install-dev      ## RGB-only colour model: 0.1.0 plus a cloud-colour encoder; 3,000, 6,000, 9,000 steps on 3,000 samples, 9,000 on 6,000, 9,000 on 9,000 (0.2.3), 9,000 on 12,000 (0.2.4), 9,000 on 15,000 (0.2.5)
 	$(BIN)/python -m models.train_i2c --init models/checkpoints/diffreg-i2c-0.1.0.pt --cloud-color --steps 3000 \
 	  --lr 1e-3 --warmup 100 --val-every 1000 --name i2c-color --out runs/i2c-color --version 0.2.0 --threads 2 --overwrite
 	$(BIN)/python -m models.train_i2c --init runs/i2c-color/diffreg-i2c-0.2.0.pt --cloud-color --steps 6000 \
@@ -65,6 +65,10 @@ train-i2c-color: install-dev      ## RGB-only colour model 0.2.3: 0.1.0 plus a c
 	  --lr 3e-4 --warmup 200 --val-every 3000 --name i2c-color-ft3 --version 0.2.2 --threads 2 --workers 2 --overwrite
 	$(BIN)/python -m models.train_i2c --init models/checkpoints/diffreg-i2c-0.2.2.pt --cloud-color --samples 9000 --steps 9000 \
 	  --lr 2.5e-4 --warmup 200 --val-every 3000 --name i2c-color-ft4 --version 0.2.3 --threads 2 --workers 2 --overwrite
+	$(BIN)/python -m models.train_i2c --init models/checkpoints/diffreg-i2c-0.2.3.pt --cloud-color --samples 12000 --steps 9000 \
+	  --lr 2e-4 --warmup 200 --val-every 3000 --name i2c-color-ft5 --version 0.2.4 --threads 2 --workers 2 --overwrite
+	$(BIN)/python -m models.train_i2c --init models/checkpoints/diffreg-i2c-0.2.4.pt --cloud-color --samples 15000 --steps 9000 \
+	  --lr 1.5e-4 --warmup 200 --val-every 3000 --name i2c-color-ft6 --version 0.2.5 --threads 2 --workers 2 --overwrite
 
 export-i2c: install-dev           ## i2c colour checkpoint -> artifacts/diffreg-i2c-0.2.3 (S = 1, every mutual max)
 	$(BIN)/python export/export_i2c.py --checkpoint models/checkpoints/diffreg-i2c-0.2.3.pt --out artifacts/diffreg-i2c-0.2.3 \
