@@ -10,6 +10,7 @@ from service.pipeline.image_to_cloud import project, reprojection_errors
 from service.pipeline.plan_pnp import (associate, candidates, draw_triples, heaviest, inlier_mask, p3p_many, plan_pnp,
                                        plan_support, refine_many, reprojection_many)
 from service.pipeline.pose import make_transform
+from service.settings import DEFAULT_I2C_MODEL_DIR
 from tests.conftest import random_rigid
 from tests.service.test_image_to_cloud import GOLDEN_I2C, K160
 
@@ -246,7 +247,7 @@ def test_i2c_chains_stop_when_a_plan_repeats(reads_noise, monkeypatch):
 
 # ------------------------------------------------------------------------------------- trained i2c, end to end
 
-TRAINED_I2C = GOLDEN_I2C.parents[2] / "artifacts" / "diffreg-i2c-0.2.3"
+TRAINED_I2C = DEFAULT_I2C_MODEL_DIR        # the served model: its version is bumped in service.settings only
 
 
 @pytest.fixture(scope="module")
