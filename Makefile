@@ -70,8 +70,8 @@ train-i2c-color: install-dev      ## RGB-only colour model: 0.1.0 plus a cloud-c
 	$(BIN)/python -m models.train_i2c --init models/checkpoints/diffreg-i2c-0.2.4.pt --cloud-color --samples 15000 --steps 9000 \
 	  --lr 1.5e-4 --warmup 200 --val-every 3000 --name i2c-color-ft6 --version 0.2.5 --threads 2 --workers 2 --overwrite
 
-export-i2c: install-dev           ## i2c colour checkpoint -> artifacts/diffreg-i2c-0.2.3 (S = 1, every mutual max)
-	$(BIN)/python export/export_i2c.py --checkpoint models/checkpoints/diffreg-i2c-0.2.3.pt --out artifacts/diffreg-i2c-0.2.3 \
+export-i2c: install-dev           ## i2c colour checkpoint -> artifacts/diffreg-i2c-0.2.5 (S = 1, every mutual max)
+	$(BIN)/python export/export_i2c.py --checkpoint models/checkpoints/diffreg-i2c-0.2.5.pt --out artifacts/diffreg-i2c-0.2.5 \
 	  --set pose.min_confidence=0.0 --set diffusion.num_inference_steps=1
 
 train-depth: install-dev          ## mode=image_to_cloud RGB-only depth net: render 1,500 rooms x 4 views, train from scratch

@@ -33,6 +33,9 @@ DEV_SEEDS = range(99_200, 99_400)
 VARIANTS: dict[str, dict[str, Any]] = {
     "before_choice": {"photometric_candidates": 0, "hypotheses": 5000, "keep": 300},
     "served": {},
+    # the route before the search around the answer (service.pipeline.photometric.polish) was added
+    "no_search": {"photometric_search_rounds": 0},
+    "search_1": {"photometric_search_rounds": 1},
     "candidates_1": {"photometric_candidates": 1},
     "candidates_8": {"photometric_candidates": 8},
     "hypotheses_20000": {"hypotheses": 20000, "keep": 600},

@@ -12,7 +12,7 @@ RUN python -m venv /opt/venv && /opt/venv/bin/pip install --no-cache-dir --upgra
 FROM python:3.11-slim
 ARG MODEL=diffreg-pc2pc-0.2.0
 ARG NONRIGID_MODEL=diffreg-nonrigid-0.1.1
-ARG I2C_MODEL=diffreg-i2c-0.2.3
+ARG I2C_MODEL=diffreg-i2c-0.2.5
 RUN useradd --system --uid 10001 --home /app diffreg
 WORKDIR /app
 COPY --from=build /opt/venv /opt/venv

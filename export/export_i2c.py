@@ -1,7 +1,7 @@
 """Export an image-to-cloud (variant "i2c") checkpoint to ``backbone.onnx`` + ``denoiser.onnx`` + ``manifest.json``.
 
-    python export/export_i2c.py --checkpoint models/checkpoints/diffreg-i2c-0.2.3.pt \
-        --out artifacts/diffreg-i2c-0.2.3 --set pose.min_confidence=0.0 --set diffusion.num_inference_steps=1
+    python export/export_i2c.py --checkpoint models/checkpoints/diffreg-i2c-0.2.5.pt \
+        --out artifacts/diffreg-i2c-0.2.5 --set pose.min_confidence=0.0 --set diffusion.num_inference_steps=1
     python export/export_i2c.py --tiny-random --out /tmp/tiny-i2c      # random-init tiny model
 
 Same steps and manifest format as ``export/export_onnx.py`` (whose helpers this reuses): export with named
@@ -192,7 +192,7 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", type=Path, help="torch checkpoint written by models.train_i2c")
     ap.add_argument("--tiny-random", action="store_true", help="random-init tiny config, seed 0")
-    ap.add_argument("--out", type=Path, default=ROOT / "artifacts" / "diffreg-i2c-0.2.3")
+    ap.add_argument("--out", type=Path, default=ROOT / "artifacts" / "diffreg-i2c-0.2.5")
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="override a service-side parameter, e.g. diffusion.num_inference_steps=1")
     args = ap.parse_args(argv)

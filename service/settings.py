@@ -10,7 +10,7 @@ from service.pipeline import DEFAULT_HYPOTHESES, ESCALATE_HYPOTHESES
 
 DEFAULT_MODEL_DIR = Path(__file__).resolve().parents[1] / "artifacts" / "diffreg-pc2pc-0.2.0"
 DEFAULT_NONRIGID_MODEL_DIR = Path(__file__).resolve().parents[1] / "artifacts" / "diffreg-nonrigid-0.1.1"
-DEFAULT_I2C_MODEL_DIR = Path(__file__).resolve().parents[1] / "artifacts" / "diffreg-i2c-0.2.3"
+DEFAULT_I2C_MODEL_DIR = Path(__file__).resolve().parents[1] / "artifacts" / "diffreg-i2c-0.2.5"
 DEFAULT_DEPTH_MODEL_DIR = Path(__file__).resolve().parents[1] / "artifacts" / "diffreg-depth-0.1.0"
 # the values of DIFFREG_ONE_SHOT / DIFFREG_SECOND_LOOK, also the choices of the scripts' --one-shot / --second-look
 ONE_SHOT_SETTINGS = ("none", "escalation", "pooled")

@@ -56,7 +56,7 @@ from service.pipeline.manifest import ModelManifest
 from service.pipeline.mono_depth import MonoDepthModel
 from service.pipeline.hypotheses import agrees
 from service.pipeline.photometric import (CHOICE_DEFAULTS, DISTINCT_DEG, DISTINCT_M, PHOTOMETRIC_DEFAULTS,
-                                         camera_motion, choose_and_refine, keep_refined)
+                                         SEARCH_DEFAULTS, camera_motion, choose_and_refine, keep_refined, polish)
 from service.pipeline.plan_pnp import PLAN_PNP_DEFAULTS, associate, plan_pnp
 from service.pipeline.pose import fitness_rmse, make_transform, rigid_inverse, scale_icp
 from service.pipeline.preprocess import voxel_downsample
@@ -80,7 +80,7 @@ REPEAT_TOLERANCE = 1e-4
 # visible points, else "uncertain" (not calibrated into a probability; bench/i2c_photometric_probe.py)
 PNP_DEFAULTS = {"method": "plan", "min_confidence": 0.05, "reprojection_px": 8.0, "ransac_iterations": 2000,
                 "refine_iterations": 10, **PLAN_PNP_DEFAULTS, "photometric": True, **PHOTOMETRIC_DEFAULTS,
-                **CHOICE_DEFAULTS, "ok_explained": 0.7,
+                **CHOICE_DEFAULTS, **SEARCH_DEFAULTS, "ok_explained": 0.7,
                 "grid_shifts": [[0, 0]]}    # patch-grid offsets (model-input pixels): one backbone + plans each
 PNP_METHODS = ("plan", "ransac")
 BACKBONE_INPUTS = ("image", "img_pixels", "cloud_patch_feats", "cloud_point_feats", "cloud_points_c",
@@ -690,11 +690,19 @@ class ImageToCloudPipeline:
         if cv2p is not None:
             t1 = time.perf_counter()
             poses = np.concatenate([t_c[None]] + hyps)                     # the PnP's pick first
-            ch = choose_and_refine(poses, image.astype(np.float32) / 255.0, k.matrix(), cloud - c,
-                                   np.asarray(colors, np.float64), cv2p, seed=seed,
+            img01, pts_c, col = image.astype(np.float32) / 255.0, cloud - c, np.asarray(colors, np.float64)
+            ch = choose_and_refine(poses, img01, k.matrix(), pts_c, col, cv2p, seed=seed,
                                    **{key: cfg[key] for key in CHOICE_DEFAULTS},
                                    **{key: cfg[key] for key in PHOTOMETRIC_DEFAULTS})
             pr = ch.refinement
+            if int(cfg["photometric_search_rounds"]) > 0:                 # the search around the answer
+                pr = polish(pr, ch.start, img01, k.matrix(), pts_c, col, cv2p, seed=seed,
+                            photometric_search_rounds=int(cfg["photometric_search_rounds"]),
+                            search={key: cfg[key] for key in ("photometric_score_points", "photometric_score_width",
+                                                              *SEARCH_DEFAULTS) if key != "photometric_search_rounds"},
+                            photometric_quick_points=int(cfg["photometric_quick_points"]),
+                            photometric_quick_widths=list(cfg["photometric_quick_widths"]),
+                            **{key: cfg[key] for key in PHOTOMETRIC_DEFAULTS})
             kept = keep_refined(pr)
             t_c = pr.transformation if kept else ch.start
             moved, turned = camera_motion(ch.hypothesis, t_c)

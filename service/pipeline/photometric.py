@@ -16,11 +16,15 @@ photometric visual odometry, here with a 3-D map instead of a second image).
   pyramid (blurred, so that a pose a few pixels off still sees the slope towards the right one).
 
 A step is kept only where it lowers the cost; the result says how far the pose moved and what the cost did,
-and the caller decides whether to keep it. Pure NumPy (+ OpenCV for the pyramid and Rodrigues).
+and the caller decides whether to keep it. The route first lets the image choose among the PnP's hypotheses
+(``choose_and_refine``), then searches around the chosen pose (``polish``): Gauss-Newton only finds the minimum
+of its own basin, and many answers a few degrees off sit in a shallow one next to the right pose's (on
+development views the true pose explained more of the image than the answer for most such near misses).
+Pure NumPy (+ OpenCV for the pyramid and Rodrigues).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -44,6 +48,15 @@ PHOTOMETRIC_DEFAULTS = {"photometric_widths": [160, 320], "photometric_iteration
 DISTINCT_M, DISTINCT_DEG = 0.2, 10.0     # poses closer than this in translation and rotation count as one
 CHOICE_DEFAULTS = {"photometric_candidates": 4, "photometric_score_points": 2000, "photometric_score_width": 80,
                    "photometric_quick_points": 5000, "photometric_quick_widths": [160]}
+# the search around the answer (polish): a pose a few degrees off often sits in a local minimum of the photometric
+# cost that a start nearby escapes. Each round scores ``photometric_search_poses`` poses near the answer so far (the
+# camera turned about its centre by up to ``photometric_search_deg``, its centre moved by N(0, photometric_search_m^2)
+# per axis), quick-refines the ``photometric_search_candidates`` best distinct ones and keeps the best where it
+# explains more; the winner is refined fully. On 120 development views (bench/i2c_choice_probe.py, diffreg-i2c
+# 0.2.5) 80 -> 83 right (4 gained, 1 lost), the route's median time 1.62 -> 2.36 s in the same run at a slow hour
+# (bench/results/i2c_choice_probe-120-search-0.2.5.json; docs/findings.md)
+SEARCH_DEFAULTS = {"photometric_search_rounds": 2, "photometric_search_poses": 400, "photometric_search_deg": 8.0,
+                   "photometric_search_m": 0.1, "photometric_search_candidates": 2}
 
 
 @dataclass
@@ -368,3 +381,78 @@ def keep_refined(r: PhotometricResult, min_visible_share: float = 0.5) -> bool:
     ``min_visible_share`` of the points the input pose saw (a pose can lower a mean cost by looking away)."""
     return bool(np.isfinite(r.cost_after) and r.cost_after < r.cost_before
                 and r.visible >= min_visible_share * r.visible_before)
+
+
+def around(t: F64, n: int, degrees: float, metres: float, rng: np.random.Generator) -> F64:
+    """t (4, 4) T_cloud_to_camera first, then n poses near it -> (n + 1, 4, 4): each camera turned about its own
+    centre (a uniformly random axis, an angle uniform in [0, degrees]) and its centre moved by N(0, metres^2) per
+    axis."""
+    t = np.asarray(t, np.float64)
+    centre = -t[:3, :3].T @ t[:3, 3]
+    axes = rng.normal(size=(int(n), 3))
+    axes /= np.maximum(np.linalg.norm(axes, axis=1, keepdims=True), 1e-12)
+    angles = np.radians(rng.uniform(0.0, float(degrees), int(n)))
+    out = np.tile(np.eye(4), (int(n) + 1, 1, 1))
+    out[0] = t
+    for i in range(int(n)):
+        c = centre + rng.normal(0.0, float(metres), 3)
+        r = _rodrigues(axes[i] * angles[i]) @ t[:3, :3]
+        out[i + 1, :3, :3], out[i + 1, :3, 3] = r, -r @ c
+    return out
+
+
+def _rodrigues(w: F64) -> F64:
+    """Axis-angle (3,) -> rotation (3, 3)."""
+    a = float(np.linalg.norm(w))
+    if a < 1e-12:
+        return np.eye(3)
+    x, y, z = np.asarray(w, np.float64) / a
+    kx = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    return np.eye(3) + np.sin(a) * kx + (1.0 - np.cos(a)) * (kx @ kx)
+
+
+def search_around(t: F64, image01: NDArray[np.float32], k: F64, points: F64, colors: F64, cv2: Any, seed: Any = 0,
+                  photometric_search_poses: int = 400, photometric_search_deg: float = 8.0,
+                  photometric_search_m: float = 0.1, photometric_search_candidates: int = 2,
+                  photometric_score_points: int = 2000, photometric_score_width: int = 80, **quick: Any
+                  ) -> PhotometricResult | None:
+    """One round of the search (see SEARCH_DEFAULTS): score the poses ``around`` t (t itself excluded), refine the
+    best distinct ones with ``quick`` (refine_photometric's settings) -> the refinement that explains most (None when
+    no pose was refined)."""
+    rng = np.random.default_rng(seed)
+    poses = around(t, int(photometric_search_poses), photometric_search_deg, photometric_search_m, rng)[1:]
+    pick = rng.choice(len(points), min(len(points), int(photometric_score_points)), replace=False)
+    scores = photometric_scores(poses, image01, k, points[pick], colors[pick], cv2, int(photometric_score_width))
+    order = np.argsort(-scores, kind="stable")
+    best: PhotometricResult | None = None
+    for i in distinct_poses(poses[order], int(photometric_search_candidates)):
+        q = refine_photometric(poses[order[i]], image01, k, points, colors, cv2, **quick)
+        if best is None or q.explained > best.explained:
+            best = q
+    return best
+
+
+def polish(r: PhotometricResult, start: F64, image01: NDArray[np.float32], k: F64, points: F64, colors: F64,
+           cv2: Any, seed: int = 0, photometric_search_rounds: int = 2, search: dict[str, Any] | None = None,
+           photometric_quick_points: int = 5000, photometric_quick_widths: list[int] = (160,),
+           **refine: Any) -> PhotometricResult:
+    """After the choice (r: the full refinement from ``start``): ``photometric_search_rounds`` rounds of
+    ``search_around`` at the quick level (points, widths), each kept where it explains more than the pose so far
+    (r's, quick-refined, to begin with), then a full refinement (``refine``, every level) of the best -> that,
+    or r where it explains less than r. Measured against ``start``: cost_before, visible_before, moved and turned
+    are start's, so ``keep_refined`` still asks "better than the hypothesis?". ``search``: search_around's
+    settings."""
+    quick = {**refine, "photometric_points": int(photometric_quick_points),
+             "photometric_widths": list(photometric_quick_widths)}
+    kept = keep_refined(r)
+    cur = refine_photometric(r.transformation if kept else start, image01, k, points, colors, cv2, seed=seed, **quick)
+    for i in range(int(photometric_search_rounds)):
+        s = search_around(cur.transformation, image01, k, points, colors, cv2, seed=[seed, 23, i], **(search or {}),
+                          **quick)
+        if s is not None and s.explained > cur.explained:
+            cur = s
+    full = refine_photometric(cur.transformation, image01, k, points, colors, cv2, seed=seed, **refine)
+    if kept and not full.explained > r.explained:
+        return r
+    moved, turned = camera_motion(start, full.transformation)
+    return replace(full, cost_before=r.cost_before, visible_before=r.visible_before, moved_m=moved, turned_deg=turned)

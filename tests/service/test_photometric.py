@@ -156,3 +156,50 @@ def test_choice_finds_the_true_pose_among_wrong_hypotheses(rng):
     assert only.chosen_rank == -1 and only.scored == 0
     np.testing.assert_array_equal(only.hypothesis, wrong)
     assert err(only.refinement.transformation if keep_refined(only.refinement) else wrong, gt, cloud) > 0.05
+
+
+def test_rodrigues_matches_opencv(rng):
+    from service.pipeline.photometric import _rodrigues
+    np.testing.assert_array_equal(_rodrigues(np.zeros(3)), np.eye(3))
+    for _ in range(5):
+        w = rng.normal(size=3) * rng.uniform(0.01, 3.0)
+        np.testing.assert_allclose(_rodrigues(w), cv2.Rodrigues(w.reshape(3, 1))[0], atol=1e-12)
+
+
+def test_poses_around_stay_within_the_search_radius(rng):
+    """around: the given pose first, then rotations (about the camera centre) of at most the given angle, camera
+    centres spread by about the given distance, reproducible from the generator's seed."""
+    from service.pipeline.hypotheses import pose_distance
+    from service.pipeline.photometric import around
+    _, _, _, gt = wall_scene(rng)
+    got = around(gt, 300, 8.0, 0.1, np.random.default_rng(5))
+    assert got.shape == (301, 4, 4)
+    np.testing.assert_array_equal(got[0], gt)
+    np.testing.assert_array_equal(got, around(gt, 300, 8.0, 0.1, np.random.default_rng(5)))
+    r = got[:, :3, :3]
+    np.testing.assert_allclose(r @ r.transpose(0, 2, 1), np.tile(np.eye(3), (301, 1, 1)), atol=1e-12)
+    np.testing.assert_allclose(np.linalg.det(r), 1.0, atol=1e-12)
+    angles = np.array([pose_distance(gt, t)[0] for t in got[1:]])
+    assert angles.max() <= 8.0 + 1e-9 and angles.mean() > 3.0              # uniform in [0, 8]: mean 4
+    centre = lambda t: -t[:3, :3].T @ t[:3, 3]                             # noqa: E731
+    spread = np.array([centre(t) - centre(gt) for t in got[1:]])
+    assert 0.08 < spread.std(0).mean() < 0.12 and np.abs(spread.mean(0)).max() < 0.03
+
+
+def test_polish_finds_the_texture_from_further_off_and_keeps_the_start_as_reference(rng):
+    """From a pose 6 degrees / 15 cm off, where one refinement falls short, the search around it lands on the
+    truth; the result is measured against the start (cost_before, moved), so keep_refined still compares with it.
+    No rounds: one more refinement over every level only, so never worse than the first."""
+    from service.pipeline.photometric import polish
+    img, cloud, col, gt = wall_scene(rng)
+    start = perturb(gt, 6.0, 0.15)
+    first = refine_photometric(start, img, K, cloud, col, cv2, photometric_widths=[160, 320])
+    got = polish(first, start, img, K, cloud, col, cv2, photometric_search_rounds=2,
+                 photometric_widths=[160, 320])
+    assert err(got.transformation, gt, cloud) < 0.01 < err(first.transformation, gt, cloud)
+    assert got.explained > first.explained and keep_refined(got)
+    assert got.cost_before == first.cost_before and got.visible_before == first.visible_before
+    assert got.moved_m == pytest.approx(float(np.linalg.norm(
+        got.transformation[:3, :3].T @ got.transformation[:3, 3] - start[:3, :3].T @ start[:3, 3])))
+    none = polish(first, start, img, K, cloud, col, cv2, photometric_search_rounds=0, photometric_widths=[160, 320])
+    assert none.explained >= first.explained - 1e-9 and none.cost_before == first.cost_before
