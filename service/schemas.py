@@ -235,6 +235,10 @@ class PhotometricRefinement(BaseModel):
                              "the PnP's own pick)")
     changed_hypothesis: bool = Field(False, description="true when the chosen hypothesis is another pose than the "
                                      "one the PnP verification picked (more than 0.2 m or 10 degrees from it)")
+    search_rounds: int = Field(0, description="rounds of the search around the chosen pose (pose.photometric_search_"
+                               "rounds; 0 = no search)")
+    search_improved: bool = Field(False, description="true when the search found a pose nearby that explains more "
+                                  "of the image than the chosen one, and the answer is that pose")
 
 
 class ImageToCloudResponse(BaseModel):

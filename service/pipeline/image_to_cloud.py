@@ -695,9 +695,10 @@ class ImageToCloudPipeline:
                                    **{key: cfg[key] for key in CHOICE_DEFAULTS},
                                    **{key: cfg[key] for key in PHOTOMETRIC_DEFAULTS})
             pr = ch.refinement
-            if int(cfg["photometric_search_rounds"]) > 0:                 # the search around the answer
+            rounds = int(cfg["photometric_search_rounds"])
+            if rounds > 0:                                                # the search around the answer
                 pr = polish(pr, ch.start, img01, k.matrix(), pts_c, col, cv2p, seed=seed,
-                            photometric_search_rounds=int(cfg["photometric_search_rounds"]),
+                            photometric_search_rounds=rounds,
                             search={key: cfg[key] for key in ("photometric_score_points", "photometric_score_width",
                                                               *SEARCH_DEFAULTS) if key != "photometric_search_rounds"},
                             photometric_quick_points=int(cfg["photometric_quick_points"]),
@@ -710,7 +711,8 @@ class ImageToCloudPipeline:
                      "explained": pr.explained if kept else None, "visible_points": pr.visible,
                      "moved": moved, "turned_deg": turned, "hypotheses_scored": ch.scored,
                      "candidates_refined": ch.refined, "chosen_rank": ch.chosen_rank,
-                     "changed_hypothesis": not agrees(poses[0], ch.hypothesis, DISTINCT_DEG, DISTINCT_M)}
+                     "changed_hypothesis": not agrees(poses[0], ch.hypothesis, DISTINCT_DEG, DISTINCT_M),
+                     "search_rounds": max(0, rounds), "search_improved": kept and pr is not ch.refinement}
             if photo["changed_hypothesis"] or kept:                       # the answer's own correspondences
                 corr = associate(best_plan, t_c, pix_full, sp, k.matrix(), thr, int(cfg["score_top"]),
                                  float(cfg["sigma_frac"]))

@@ -259,13 +259,14 @@ def dev_view():
 
 
 @pytest.mark.skipif(not (TRAINED_I2C / "manifest.json").is_file(), reason="trained i2c model not in artifacts/")
-@pytest.mark.parametrize("photometric", [True, False])
-def test_trained_i2c_registers_a_development_view_from_rgb_only(dev_view, photometric, monkeypatch):
+@pytest.mark.parametrize("photometric,search", [(True, 2), (True, 0), (False, 2)])
+def test_trained_i2c_registers_a_development_view_from_rgb_only(dev_view, photometric, search, monkeypatch):
     from service.pipeline.image_to_cloud import I2CModel, ImageToCloudPipeline
     from service.pipeline.images import Intrinsics
     s = dev_view
     m = I2CModel.load(TRAINED_I2C, 2)
     m.pose_cfg["photometric"] = photometric
+    m.pose_cfg["photometric_search_rounds"] = search
     pipe = ImageToCloudPipeline(None, m)                                  # route matching needs no rigid model
     k = Intrinsics(float(s.K[0, 0]), float(s.K[1, 1]), float(s.K[0, 2]), float(s.K[1, 2]))
     r = pipe._rgb(s.image, s.cloud, k, None, 0, 3, lambda *a: None, s.cloud_colors.astype(np.float64) / 255.0)
@@ -278,6 +279,8 @@ def test_trained_i2c_registers_a_development_view_from_rgb_only(dev_view, photom
         assert r.photometric_refinement is not None and r.photometric_refinement["kept"]
         assert rmse < 0.02 and "photometric" in r.timings_ms
         assert r.photometric_refinement["explained"] > 0.9 and r.status == "ok"
+        assert r.photometric_refinement["search_rounds"] == search               # 0: the search is off
+        assert search or not r.photometric_refinement["search_improved"]
         # the JSON answer: a non-finite cost (nothing visible) is left out, never sent as NaN / Infinity
         import dataclasses
 
