@@ -51,6 +51,8 @@ def main() -> None:
     m = I2CModel.load(args.model_dir, args.threads)
     m.pose_cfg = {**m.pose_cfg, **choice["meta"]["variants"][args.variant]}
     pipe = ImageToCloudPipeline(None, m)
+    # every view of that run is generated, not only the near misses: the clouds are resampled by one generator
+    # running through the views in order, so only the whole sequence gives the clouds the probe saw
     cases = [c for c in synthetic_cases(len(choice["per_view"]), 640, 480, 200_000, start=0, seeds=DEV_SEEDS)
              if c["name"] in near]
     rows: list[dict[str, Any]] = []

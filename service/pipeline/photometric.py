@@ -31,6 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from service.pipeline.hypotheses import agrees, pose_distance
+from service.pipeline.pose import rotvec_to_matrix
 
 F64 = NDArray[np.float64]
 
@@ -328,6 +329,21 @@ def distinct_poses(poses: F64, n: int, metres: float = DISTINCT_M, degrees: floa
     return out
 
 
+def best_distinct(poses: F64, image01: NDArray[np.float32], k: F64, points: F64, colors: F64, cv2: Any,
+                  rng: np.random.Generator, n: int, score_points: int, score_width: int) -> list[int]:
+    """Indices into poses (H, 4, 4) of the ``n`` best distinct ones by ``photometric_scores`` (on ``score_points``
+    cloud points drawn with rng, image at ``score_width``), best first."""
+    pick = rng.choice(len(points), min(len(points), int(score_points)), replace=False)
+    scores = photometric_scores(poses, image01, k, points[pick], colors[pick], cv2, int(score_width))
+    order = np.argsort(-scores, kind="stable")
+    return [int(order[i]) for i in distinct_poses(poses[order], int(n))]
+
+
+def quick_settings(refine: dict[str, Any], points: int, widths: list[int]) -> dict[str, Any]:
+    """refine_photometric's settings for a quick refinement: ``refine`` with fewer points and the quick levels."""
+    return {**refine, "photometric_points": int(points), "photometric_widths": list(widths)}
+
+
 @dataclass
 class Choice:
     """What choose_and_refine did."""
@@ -355,13 +371,9 @@ def choose_and_refine(poses: F64, image01: NDArray[np.float32], k: F64, points: 
     if int(photometric_candidates) <= 0 or len(poses) == 1:
         return Choice(refine_photometric(poses[0], image01, k, points, colors, cv2, seed=seed, **refine),
                       poses[0], poses[0], 0, 0, -1)
-    rng = np.random.default_rng([seed, 11])
-    pick = rng.choice(len(points), min(len(points), int(photometric_score_points)), replace=False)
-    scores = photometric_scores(poses, image01, k, points[pick], colors[pick], cv2, int(photometric_score_width))
-    order = np.argsort(-scores, kind="stable")
-    cand = [int(order[i]) for i in distinct_poses(poses[order], int(photometric_candidates))]
-    quick_kw = {**refine, "photometric_points": int(photometric_quick_points),
-                "photometric_widths": list(photometric_quick_widths)}
+    cand = best_distinct(poses, image01, k, points, colors, cv2, np.random.default_rng([seed, 11]),
+                         photometric_candidates, photometric_score_points, photometric_score_width)
+    quick_kw = quick_settings(refine, photometric_quick_points, photometric_quick_widths)
     best: tuple[float, int, F64] = (-np.inf, 0, poses[cand[0]])
     for rank, i in enumerate(cand):
         q = refine_photometric(poses[i], image01, k, points, colors, cv2, seed=seed, **quick_kw)
@@ -396,19 +408,9 @@ def around(t: F64, n: int, degrees: float, metres: float, rng: np.random.Generat
     out[0] = t
     for i in range(int(n)):
         c = centre + rng.normal(0.0, float(metres), 3)
-        r = _rodrigues(axes[i] * angles[i]) @ t[:3, :3]
+        r = rotvec_to_matrix(axes[i] * angles[i]) @ t[:3, :3]
         out[i + 1, :3, :3], out[i + 1, :3, 3] = r, -r @ c
     return out
-
-
-def _rodrigues(w: F64) -> F64:
-    """Axis-angle (3,) -> rotation (3, 3)."""
-    a = float(np.linalg.norm(w))
-    if a < 1e-12:
-        return np.eye(3)
-    x, y, z = np.asarray(w, np.float64) / a
-    kx = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
-    return np.eye(3) + np.sin(a) * kx + (1.0 - np.cos(a)) * (kx @ kx)
 
 
 def search_around(t: F64, image01: NDArray[np.float32], k: F64, points: F64, colors: F64, cv2: Any, seed: Any = 0,
@@ -421,12 +423,10 @@ def search_around(t: F64, image01: NDArray[np.float32], k: F64, points: F64, col
     no pose was refined)."""
     rng = np.random.default_rng(seed)
     poses = around(t, int(photometric_search_poses), photometric_search_deg, photometric_search_m, rng)[1:]
-    pick = rng.choice(len(points), min(len(points), int(photometric_score_points)), replace=False)
-    scores = photometric_scores(poses, image01, k, points[pick], colors[pick], cv2, int(photometric_score_width))
-    order = np.argsort(-scores, kind="stable")
     best: PhotometricResult | None = None
-    for i in distinct_poses(poses[order], int(photometric_search_candidates)):
-        q = refine_photometric(poses[order[i]], image01, k, points, colors, cv2, **quick)
+    for i in best_distinct(poses, image01, k, points, colors, cv2, rng, photometric_search_candidates,
+                           photometric_score_points, photometric_score_width):
+        q = refine_photometric(poses[i], image01, k, points, colors, cv2, **quick)
         if best is None or q.explained > best.explained:
             best = q
     return best
@@ -442,8 +442,7 @@ def polish(r: PhotometricResult, start: F64, image01: NDArray[np.float32], k: F6
     or r where it explains less than r. Measured against ``start``: cost_before, visible_before, moved and turned
     are start's, so ``keep_refined`` still asks "better than the hypothesis?". ``search``: search_around's
     settings."""
-    quick = {**refine, "photometric_points": int(photometric_quick_points),
-             "photometric_widths": list(photometric_quick_widths)}
+    quick = quick_settings(refine, photometric_quick_points, photometric_quick_widths)
     kept = keep_refined(r)
     cur = refine_photometric(r.transformation if kept else start, image01, k, points, colors, cv2, seed=seed, **quick)
     for i in range(int(photometric_search_rounds)):

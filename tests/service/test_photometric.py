@@ -158,14 +158,6 @@ def test_choice_finds_the_true_pose_among_wrong_hypotheses(rng):
     assert err(only.refinement.transformation if keep_refined(only.refinement) else wrong, gt, cloud) > 0.05
 
 
-def test_rodrigues_matches_opencv(rng):
-    from service.pipeline.photometric import _rodrigues
-    np.testing.assert_array_equal(_rodrigues(np.zeros(3)), np.eye(3))
-    for _ in range(5):
-        w = rng.normal(size=3) * rng.uniform(0.01, 3.0)
-        np.testing.assert_allclose(_rodrigues(w), cv2.Rodrigues(w.reshape(3, 1))[0], atol=1e-12)
-
-
 def test_poses_around_stay_within_the_search_radius(rng):
     """around: the given pose first, then rotations (about the camera centre) of at most the given angle, camera
     centres spread by about the given distance, reproducible from the generator's seed."""

@@ -148,6 +148,13 @@ def test_rotvec_to_matrix():
     np.testing.assert_array_equal(rotvec_to_matrix(np.zeros(3)), np.eye(3))
 
 
+def test_rotvec_to_matrix_matches_opencv(rng):
+    cv2 = pytest.importorskip("cv2")
+    for _ in range(5):
+        w = rng.normal(size=3) * rng.uniform(0.01, 3.0)
+        np.testing.assert_allclose(rotvec_to_matrix(w), cv2.Rodrigues(w.reshape(3, 1))[0], atol=1e-12)
+
+
 def test_icp_workers_do_not_change_the_answer(rng):
     ref, surf = _wavy_surface(rng), _wavy_surface(rng)
     init = make_transform(rotvec_to_matrix(np.radians([0.5, -1.0, 2.0])), np.array([0.02, -0.015, 0.01]))
