@@ -691,14 +691,14 @@ class ImageToCloudPipeline:
             t1 = time.perf_counter()
             poses = np.concatenate([t_c[None]] + hyps)                     # the PnP's pick first
             img01, pts_c, col = image.astype(np.float32) / 255.0, cloud - c, np.asarray(colors, np.float64)
-            ch = choose_and_refine(poses, img01, k.matrix(), pts_c, col, cv2p, seed=seed,
+            rounds = int(cfg["photometric_search_rounds"])
+            ch = choose_and_refine(poses, img01, k.matrix(), pts_c, col, cv2p, seed=seed, refine_fully=rounds <= 0,
                                    **{key: cfg[key] for key in CHOICE_DEFAULTS},
                                    **{key: cfg[key] for key in PHOTOMETRIC_DEFAULTS})
             pr = ch.refinement
-            rounds = int(cfg["photometric_search_rounds"])
             if rounds > 0:                                                # the search around the answer
                 pr = polish(pr, ch.start, img01, k.matrix(), pts_c, col, cv2p, seed=seed,
-                            photometric_search_rounds=rounds,
+                            photometric_search_rounds=rounds, reference=ch.hypothesis,
                             search={key: cfg[key] for key in ("photometric_score_points", "photometric_score_width",
                                                               *SEARCH_DEFAULTS) if key != "photometric_search_rounds"},
                             photometric_quick_points=int(cfg["photometric_quick_points"]),
@@ -712,7 +712,7 @@ class ImageToCloudPipeline:
                      "moved": moved, "turned_deg": turned, "hypotheses_scored": ch.scored,
                      "candidates_refined": ch.refined, "chosen_rank": ch.chosen_rank,
                      "changed_hypothesis": not agrees(poses[0], ch.hypothesis, DISTINCT_DEG, DISTINCT_M),
-                     "search_rounds": max(0, rounds), "search_improved": kept and pr is not ch.refinement}
+                     "search_rounds": max(0, rounds), "search_improved": kept and pr.search_improved}
             if photo["changed_hypothesis"] or kept:                       # the answer's own correspondences
                 corr = associate(best_plan, t_c, pix_full, sp, k.matrix(), thr, int(cfg["score_top"]),
                                  float(cfg["sigma_frac"]))

@@ -54,8 +54,9 @@ CHOICE_DEFAULTS = {"photometric_candidates": 4, "photometric_score_points": 2000
 # camera turned about its centre by up to ``photometric_search_deg``, its centre moved by N(0, photometric_search_m^2)
 # per axis), quick-refines the ``photometric_search_candidates`` best distinct ones and keeps the best where it
 # explains more; the winner is refined fully. On 120 development views (bench/i2c_choice_probe.py, diffreg-i2c
-# 0.2.5) 80 -> 83 right (4 gained, 1 lost), the route's median time 1.62 -> 2.36 s in the same run at a slow hour
-# (bench/results/i2c_choice_probe-120-search-0.2.5.json; docs/findings.md)
+# 0.2.5) 80 -> 85 right (5 gained, 0 lost), the route's median time 1.44 -> 1.83 s in the same run
+# (bench/results/i2c_choice_probe-120-fast-0.2.5.json; the first form, which refined fully before and after the
+# search: 83 right, +0.73 s, bench/results/i2c_choice_probe-120-search-0.2.5.json; docs/findings.md)
 SEARCH_DEFAULTS = {"photometric_search_rounds": 2, "photometric_search_poses": 400, "photometric_search_deg": 8.0,
                    "photometric_search_m": 0.1, "photometric_search_candidates": 2}
 
@@ -71,6 +72,9 @@ class PhotometricResult:
                                  # finest level, final pose (after the gain / offset fit); -inf when nothing is seen
     moved_m: float               # how far the camera centre moved
     turned_deg: float            # how far it turned
+    measured_at: tuple[int, int] = (0, 0)   # (image width, cloud points) of the finest level, where the costs and
+                                            # explained were measured: results compare only where these agree
+    search_improved: bool = False           # polish: a pose found by the search around the start replaced it
 
 
 def _bilinear(img: NDArray[np.float32], u: F64, v: F64) -> NDArray[np.float32]:
@@ -109,10 +113,18 @@ def _visible(pc: F64, k: F64, w: int, h: int) -> tuple[NDArray[np.bool_], F64, F
 
 
 def _affine(obs: F64, col: F64) -> tuple[F64, F64]:
-    """Per channel, a and b minimising |obs - (a col + b)|^2 -> (3,), (3,); a kept in [0.25, 4]."""
-    cm, om = col.mean(0), obs.mean(0)
-    var = ((col - cm) ** 2).mean(0)
-    a = np.where(var > 1e-6, ((col - cm) * (obs - om)).mean(0) / np.maximum(var, 1e-6), 1.0)
+    """Per channel, a and b minimising |obs - (a col + b)|^2 -> (3,), (3,); a kept in [0.25, 4]. The sums come
+    from one product [1, col, obs]^T [1, col, obs] (3.5x faster than column means and centred products for
+    10^4 points; float64, the same a and b to 1e-12 for colours in [0, 1])."""
+    n = len(col)
+    a7 = np.empty((n, 7))
+    a7[:, 0] = 1.0
+    a7[:, 1:4], a7[:, 4:7] = col, obs
+    s = a7.T @ a7
+    cm, om = s[0, 1:4] / n, s[0, 4:7] / n
+    var = np.diagonal(s[1:4, 1:4]) / n - cm * cm
+    cov = np.diagonal(s[1:4, 4:7]) / n - cm * om
+    a = np.where(var > 1e-6, cov / np.maximum(var, 1e-6), 1.0)
     a = np.clip(a, 0.25, 4.0)
     return a, om - a * cm
 
@@ -147,11 +159,14 @@ def _fit(t: F64, pts: F64, col: F64, img: NDArray[np.float32], k: F64, fixed: bo
         vis = (z > 1e-3) & (u >= 0.5) & (u <= w - 1.5) & (v >= 0.5) & (v <= h - 1.5)
     else:
         vis, u, v = _visible(pc, k, w, h)
-    if vis.sum() < 50:
-        return None, None, int(vis.sum())
-    obs = _bilinear(img, u[vis], v[vis])
-    a, b = _affine(obs, col[vis])
-    return obs, obs - (a * col[vis] + b), int(vis.sum())
+    n = int(vis.sum())
+    if n < 50:
+        return None, None, n
+    if n < len(vis):                            # (in a step's cost, usually every point is still inside)
+        u, v, col = u[vis], v[vis], col[vis]
+    obs = _bilinear(img, u, v)
+    a, b = _affine(obs, col)
+    return obs, obs - (a * col + b), n
 
 
 def _cost(t: F64, pts: F64, col: F64, img: NDArray[np.float32], k: F64, huber: float,
@@ -220,14 +235,17 @@ def refine_photometric(t_cloud_to_camera: F64, image01: NDArray[np.float32], k: 
             r = obs - (a * c + b)                                             # (m, 3)
             hub, wgt = _huber(r, photometric_huber)
             cost = float(hub.mean())          # = _cost(t, pts[vis], ..., fixed=True): all of them are inside
-            z = X[:, 2:3]
-            fx, fy = kl[0, 0], kl[1, 1]
+            x, y, z = X[:, 0:1], X[:, 1:2], X[:, 2:3]
+            iz = 1.0 / z
             # d r / d (v, w) for X' = X + w x X + v: a_vec = grad I . d pi / d X (per channel), J = [a_vec, X x a_vec]
-            ax, ay = gu * fx / z, gv * fy / z
-            az = -(gu * fx * X[:, 0:1] + gv * fy * X[:, 1:2]) / (z * z)
-            av = np.stack([ax, ay, az], -1)                                    # (m, 3 ch, 3)
-            aw = np.cross(X[:, None, :], av)                                   # (m, 3 ch, 3)
-            J = np.concatenate([av, aw], -1).reshape(-1, 6)
+            J = np.empty((len(X), 3, 6))                                       # (m, 3 ch, 6), written in place
+            ax, ay = J[..., 0], J[..., 1]
+            np.multiply(gu, kl[0, 0] * iz, out=ax)
+            np.multiply(gv, kl[1, 1] * iz, out=ay)
+            az = J[..., 2]
+            np.multiply(-(ax * x + ay * y), iz, out=az)
+            J[..., 3], J[..., 4], J[..., 5] = y * az - z * ay, z * ax - x * az, x * ay - y * ax
+            J = J.reshape(-1, 6)
             pv = pts[vis]
             rr, ww = r.reshape(-1), wgt.reshape(-1)
             H = (J * ww[:, None]).T @ J
@@ -252,7 +270,7 @@ def refine_photometric(t_cloud_to_camera: F64, image01: NDArray[np.float32], k: 
         if li == len(levels) - 1:
             after, n_vis, explained = _final(t, pts, col, img, kl, photometric_huber)
     return PhotometricResult(t, float(before), float(after), int(n_vis), int(n_before), float(explained),
-                             *camera_motion(t0, t))
+                             *camera_motion(t0, t), measured_at=(int(img.shape[1]), len(pts)))
 
 
 def camera_motion(a: F64, b: F64) -> tuple[float, float]:
@@ -293,16 +311,18 @@ def photometric_scores(poses: F64, image01: NDArray[np.float32], k: F64, points:
         u = np.clip(u, 0.0, w - 1.000001)
         v = np.clip(v, 0.0, h - 1.000001)
         u0, v0 = np.minimum(u.astype(np.int64), w - 2), np.minimum(v.astype(np.int64), h - 2)
-        du, dv = u - u0, v - v0
+        du, dv = u - u0.astype(np.float32), v - v0.astype(np.float32)           # float32 throughout
         i = v0 * w + u0
+        i1, iw = i + 1, i + w
+        iw1 = iw + 1
         n = wgt.sum(1, dtype=np.float64)
         so, soo, soc = (np.zeros((hh, 3)) for _ in range(3))
         for ch in range(3):                                               # planar: one channel at a time
             f = planes[ch]
             top = np.take(f, i)
-            top += (np.take(f, i + 1) - top) * du
-            bot = np.take(f, i + w)
-            bot += (np.take(f, i + w + 1) - bot) * du
+            top += (np.take(f, i1) - top) * du
+            bot = np.take(f, iw)
+            bot += (np.take(f, iw1) - bot) * du
             obs = top + (bot - top) * dv                                  # (hh, n)
             ow = obs * wgt
             so[:, ch], soo[:, ch] = ow.sum(1, dtype=np.float64), (ow * obs).sum(1, dtype=np.float64)
@@ -344,6 +364,19 @@ def quick_settings(refine: dict[str, Any], points: int, widths: list[int]) -> di
     return {**refine, "photometric_points": int(points), "photometric_widths": list(widths)}
 
 
+def finer_than(refine: dict[str, Any], quick_widths: list[int]) -> dict[str, Any]:
+    """refine_photometric's settings ``refine`` with only the levels finer than the quick ones (the finest quick
+    level where none is)."""
+    finer = [w for w in refine.get("photometric_widths", PHOTOMETRIC_DEFAULTS["photometric_widths"])
+             if int(w) > max(int(x) for x in quick_widths)]
+    return {**refine, "photometric_widths": finer or list(quick_widths)[-1:]}
+
+
+def _level_width(image01: NDArray[np.floating], width: int) -> int:
+    """The width of ``_level``'s image for a level of ``width`` pixels."""
+    return max(8, int(width)) if int(width) < image01.shape[1] else int(image01.shape[1])
+
+
 @dataclass
 class Choice:
     """What choose_and_refine did."""
@@ -359,13 +392,16 @@ class Choice:
 def choose_and_refine(poses: F64, image01: NDArray[np.float32], k: F64, points: F64, colors: F64, cv2: Any,
                       seed: int = 0, photometric_candidates: int = 4, photometric_score_points: int = 2000,
                       photometric_score_width: int = 80, photometric_quick_points: int = 5000,
-                      photometric_quick_widths: list[int] = (160,), **refine: Any) -> Choice:
+                      photometric_quick_widths: list[int] = (160,), refine_fully: bool = True, **refine: Any) -> Choice:
     """Pick among H pose hypotheses (H, 4, 4), the PnP's own pick first, by the image, then refine the pick.
 
     1. every hypothesis is scored by ``photometric_scores`` (R^2 of the colours, coarse image, no z-buffer);
     2. the ``photometric_candidates`` best distinct ones (0.2 m / 10 degrees apart) get a quick refinement;
     3. the one whose kept quick refinement explains most (the first, when none was kept) is refined fully from
-       where its quick refinement ended (at the levels finer than the quick one's only). ``photometric_candidates`` 0: step 3 on poses[0] only (the PnP's pick).
+       where its quick refinement ended (at the levels finer than the quick one's only). ``photometric_candidates``
+       0: step 3 on poses[0] only (the PnP's pick). ``refine_fully`` False: no step 3 where a quick refinement was kept;
+       the Choice's refinement is then that quick one (``polish`` goes on from it: a full refinement here would
+       be done twice).
     ``refine``: refine_photometric's settings for the full refinement."""
     poses = np.asarray(poses, np.float64)
     if int(photometric_candidates) <= 0 or len(poses) == 1:
@@ -375,15 +411,16 @@ def choose_and_refine(poses: F64, image01: NDArray[np.float32], k: F64, points: 
                          photometric_candidates, photometric_score_points, photometric_score_width)
     quick_kw = quick_settings(refine, photometric_quick_points, photometric_quick_widths)
     best: tuple[float, int, F64] = (-np.inf, 0, poses[cand[0]])
+    quick: PhotometricResult | None = None
     for rank, i in enumerate(cand):
         q = refine_photometric(poses[i], image01, k, points, colors, cv2, seed=seed, **quick_kw)
         if keep_refined(q) and q.explained > best[0]:
-            best = (q.explained, rank, q.transformation)
+            best, quick = (q.explained, rank, q.transformation), q
     explained, rank, start = best
+    if quick is not None and not refine_fully:
+        return Choice(quick, poses[cand[rank]], start, len(poses), len(cand), rank)
     if np.isfinite(explained):                      # quick-refined: the full refinement skips the levels it did
-        finer = [w for w in refine.get("photometric_widths", PHOTOMETRIC_DEFAULTS["photometric_widths"])
-                 if int(w) > max(int(x) for x in photometric_quick_widths)]
-        refine = {**refine, "photometric_widths": finer or list(photometric_quick_widths)[-1:]}
+        refine = finer_than(refine, photometric_quick_widths)
     full = refine_photometric(start, image01, k, points, colors, cv2, seed=seed, **refine)
     return Choice(full, poses[cand[rank]], start, len(poses), len(cand), rank)
 
@@ -435,23 +472,47 @@ def search_around(t: F64, image01: NDArray[np.float32], k: F64, points: F64, col
 def polish(r: PhotometricResult, start: F64, image01: NDArray[np.float32], k: F64, points: F64, colors: F64,
            cv2: Any, seed: int = 0, photometric_search_rounds: int = 2, search: dict[str, Any] | None = None,
            photometric_quick_points: int = 5000, photometric_quick_widths: list[int] = (160,),
-           **refine: Any) -> PhotometricResult:
-    """After the choice (r: the full refinement from ``start``): ``photometric_search_rounds`` rounds of
-    ``search_around`` at the quick level (points, widths), each kept where it explains more than the pose so far
-    (r's, quick-refined, to begin with), then a full refinement (``refine``, every level) of the best -> that,
-    or r where it explains less than r. Measured against ``start``: cost_before, visible_before, moved and turned
-    are start's, so ``keep_refined`` still asks "better than the hypothesis?". ``search``: search_around's
-    settings."""
+           reference: F64 | None = None, **refine: Any) -> PhotometricResult:
+    """The search after the choice. r: a refinement ending at ``start`` (the quick one that
+    ``choose_and_refine(refine_fully=False)`` hands over, or a full one).
+
+    1. ``photometric_search_rounds`` rounds of ``search_around`` at the quick level (points, widths), each kept
+       where it explains more than the pose so far (r's, quick-refined unless r is quick already, to begin with);
+    2. a full refinement (``refine``) of the best, at the levels finer than the quick ones;
+    3. the answer: that, or where it explains less, r when r is a full refinement, else start as it is.
+    Measured at the finest level against ``reference`` (default start; the route gives the chosen hypothesis):
+    cost_before and visible_before are reference's, moved and turned from it, so ``keep_refined`` asks "better
+    than the reference?". ``search_improved``: a round found a better pose and the answer comes from it.
+    ``search``: search_around's settings."""
     quick = quick_settings(refine, photometric_quick_points, photometric_quick_widths)
     kept = keep_refined(r)
-    cur = refine_photometric(r.transformation if kept else start, image01, k, points, colors, cv2, seed=seed, **quick)
+    at_quick = (_level_width(image01, max(photometric_quick_widths)), min(len(points), int(photometric_quick_points)))
+    if kept and r.measured_at == at_quick:
+        cur = r                                         # already quick-refined (choose_and_refine's winner)
+    else:
+        cur = refine_photometric(r.transformation if kept else start, image01, k, points, colors, cv2, seed=seed,
+                                 **quick)
+    improved = False
     for i in range(int(photometric_search_rounds)):
         s = search_around(cur.transformation, image01, k, points, colors, cv2, seed=[seed, 23, i], **(search or {}),
                           **quick)
         if s is not None and s.explained > cur.explained:
-            cur = s
-    full = refine_photometric(cur.transformation, image01, k, points, colors, cv2, seed=seed, **refine)
-    if kept and not full.explained > r.explained:
-        return r
-    moved, turned = camera_motion(start, full.transformation)
-    return replace(full, cost_before=r.cost_before, visible_before=r.visible_before, moved_m=moved, turned_deg=turned)
+            cur, improved = s, True
+    fine = finer_than(refine, photometric_quick_widths)
+    full = refine_photometric(cur.transformation, image01, k, points, colors, cv2, seed=seed, **fine)
+
+    def measured(t: F64) -> PhotometricResult:          # t itself at the finest level (no iteration)
+        return refine_photometric(t, image01, k, points, colors, cv2, seed=seed,
+                                  **{**fine, "photometric_iterations": 0})
+
+    alt = r if kept and r.measured_at == full.measured_at else measured(start)
+    answer = full if full.explained > alt.explained else alt
+    ref = start if reference is None else np.asarray(reference, np.float64)
+    if ref is start:
+        before = (alt.cost_before, alt.visible_before)  # r's and measured(start)'s are start's
+    else:
+        m = measured(ref)
+        before = (m.cost_before, m.visible_before)
+    moved, turned = camera_motion(ref, answer.transformation)
+    return replace(answer, cost_before=before[0], visible_before=before[1], moved_m=moved, turned_deg=turned,
+                   search_improved=improved and answer is full)

@@ -195,3 +195,43 @@ def test_polish_finds_the_texture_from_further_off_and_keeps_the_start_as_refere
         got.transformation[:3, :3].T @ got.transformation[:3, 3] - start[:3, :3].T @ start[:3, 3])))
     none = polish(first, start, img, K, cloud, col, cv2, photometric_search_rounds=0, photometric_widths=[160, 320])
     assert none.explained >= first.explained - 1e-9 and none.cost_before == first.cost_before
+
+
+def test_affine_fit_equals_the_centred_least_squares_and_clips_the_gain(rng):
+    """_affine's sums from one product equal the textbook centred fit; a flat channel gets gain 1, a
+    negative or huge gain is clipped to [0.25, 4]."""
+    col = rng.uniform(0, 1, (5000, 3))
+    obs = (col * np.array([0.7, 1.3, 2.0]) + np.array([0.1, -0.05, 0.02]) + rng.normal(0, 0.01, (5000, 3)))
+    a, b = _affine(obs.astype(np.float32), col)
+    cm, om = col.mean(0), obs.astype(np.float32).astype(np.float64).mean(0)
+    ref = ((col - cm) * (obs.astype(np.float32) - om)).mean(0) / ((col - cm) ** 2).mean(0)
+    np.testing.assert_allclose(a, ref, atol=1e-10)
+    np.testing.assert_allclose(b, om - ref * cm, atol=1e-10)
+    flat = col.copy()
+    flat[:, 1] = 0.5
+    a2, _ = _affine(np.stack([obs[:, 0], obs[:, 1], -10 * col[:, 2]], 1), flat)
+    assert a2[1] == 1.0 and a2[2] == 0.25
+
+
+def test_choice_hands_its_quick_refinement_to_the_search(rng):
+    """refine_fully=False: the same choice, but the Choice's refinement is the winner's quick one (measured at the
+    quick level), and polish goes on from it without refining it again; its answer is measured at the finest
+    level against the start, as a full choice's would be."""
+    from service.pipeline.photometric import polish
+    img, cloud, col, gt = wall_scene(rng)
+    poses = np.stack([perturb(gt, 8.0, 0.25), perturb(gt, -15.0, 0.5), perturb(gt, 1.0, 0.03)])
+    full = choose_and_refine(poses, img, K, cloud, col, cv2, photometric_candidates=3, photometric_widths=[160, 320])
+    quick = choose_and_refine(poses, img, K, cloud, col, cv2, photometric_candidates=3, photometric_widths=[160, 320],
+                              refine_fully=False)
+    np.testing.assert_array_equal(quick.hypothesis, full.hypothesis)
+    np.testing.assert_array_equal(quick.start, full.start)
+    np.testing.assert_array_equal(quick.refinement.transformation, quick.start)
+    assert quick.refinement.measured_at == (160, 5000) and full.refinement.measured_at == (320, 15000)
+    got = polish(quick.refinement, quick.start, img, K, cloud, col, cv2, photometric_search_rounds=1,
+                 photometric_widths=[160, 320])
+    assert got.measured_at == (320, 15000) and keep_refined(got) and err(got.transformation, gt, cloud) < 0.02
+    at_start = refine_photometric(quick.start, img, K, cloud, col, cv2, photometric_widths=[320],
+                                  photometric_iterations=0)
+    np.testing.assert_array_equal(at_start.transformation, quick.start)
+    assert got.cost_before == at_start.cost_before and got.visible_before == at_start.visible_before
+    assert isinstance(got.search_improved, bool)
