@@ -36,6 +36,10 @@ VARIANTS: dict[str, dict[str, Any]] = {
     # the route before the search around the answer (service.pipeline.photometric.polish) was added
     "no_search": {"photometric_search_rounds": 0},
     "search_1": {"photometric_search_rounds": 1},
+    "search_200": {"photometric_search_poses": 200},
+    # the PnP's plan verification at half its hypotheses and kept poses (5,000 / 300 before the photometric choice)
+    "plan_5000": {"hypotheses": 5000, "keep": 300},
+    "plan_5000_search_1": {"hypotheses": 5000, "keep": 300, "photometric_search_rounds": 1},
     "candidates_1": {"photometric_candidates": 1},
     "candidates_8": {"photometric_candidates": 8},
     "hypotheses_20000": {"hypotheses": 20000, "keep": 600},

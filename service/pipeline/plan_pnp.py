@@ -304,31 +304,40 @@ def refine_many(rs: F64, ts: F64, obj: F64, img: F64, kk: F64, masks: NDArray[np
     idx = np.argsort(~masks, axis=1, kind="stable")[:, :m]                 # each pose's pairs first
     w0 = np.take_along_axis(masks, idx, 1).astype(np.float64)
     ob, im = obj[idx], img[idx]                                           # (H, m, 3), (H, m, 2)
+    obx, oby, obz = (np.ascontiguousarray(ob[..., i]) for i in range(3))  # planar: (H, m) each
+    imu, imv = np.ascontiguousarray(im[..., 0]), np.ascontiguousarray(im[..., 1])
     r, t = np.array(rs, np.float64), np.array(ts, np.float64)
 
     def residuals(r: F64, t: F64) -> tuple[F64, ...]:
-        q = ob @ r.transpose(0, 2, 1) + t[:, None, :]
-        z = q[..., 2]
+        qx, qy, z = (r[:, i, 0, None] * obx + r[:, i, 1, None] * oby + r[:, i, 2, None] * obz + t[:, i, None]
+                     for i in range(3))
         front = z > min_z
         iz = np.where(front, 1.0 / np.where(front, z, 1.0), 0.0)
         w = w0 * front
-        xi, yi = q[..., 0] * iz, q[..., 1] * iz
-        ru = (fx * xi + cx - im[..., 0]) * w
-        rv = (fy * yi + cy - im[..., 1]) * w
+        xi, yi = qx * iz, qy * iz
+        ru = (fx * xi + cx - imu) * w
+        rv = (fy * yi + cy - imv) * w
         return (ru * ru + rv * rv).sum(1), ru, rv, xi, yi, iz, w
 
     cost, ru, rv, xi, yi, iz, w = residuals(r, t)
     lam = np.full(len(r), 1e-3)
     eye6 = np.eye(6)[None]
-    j = np.zeros(r.shape[:1] + (2 * m, 6))
+    jt = np.zeros(r.shape[:1] + (6, 2 * m))                               # J^T, rows contiguous: u pairs, v pairs
     for _ in range(int(iterations)):
         zz = w * iz
-        ju, jv = j[:, :m], j[:, m:]                                       # views: rows u then rows v
-        ju[..., 0], ju[..., 1], ju[..., 2] = -fx * xi * yi * w, fx * (1 + xi * xi) * w, -fx * yi * w
-        ju[..., 3], ju[..., 4], ju[..., 5] = fx * zz, 0.0, -fx * xi * zz
-        jv[..., 0], jv[..., 1], jv[..., 2] = -fy * (1 + yi * yi) * w, fy * xi * yi * w, fy * xi * w
-        jv[..., 3], jv[..., 4], jv[..., 5] = 0.0, fy * zz, -fy * yi * zz
-        jt = j.transpose(0, 2, 1)
+        xw, yw, xyw = xi * w, yi * w, xi * yi * w
+        ju, jv = jt[:, :, :m], jt[:, :, m:]
+        np.multiply(xyw, -fx, out=ju[:, 0])
+        np.multiply(xi * xw + w, fx, out=ju[:, 1])
+        np.multiply(yw, -fx, out=ju[:, 2])
+        np.multiply(zz, fx, out=ju[:, 3])
+        np.multiply(xi * zz, -fx, out=ju[:, 5])
+        np.multiply(yi * yw + w, -fy, out=jv[:, 0])
+        np.multiply(xyw, fy, out=jv[:, 1])
+        np.multiply(xw, fy, out=jv[:, 2])
+        np.multiply(zz, fy, out=jv[:, 4])
+        np.multiply(yi * zz, -fy, out=jv[:, 5])
+        j = jt.transpose(0, 2, 1)
         a = jt @ j                                                        # (H, 6, 6)
         g = (jt @ np.concatenate([ru, rv], 1)[..., None])[..., 0]
         diag = np.maximum(np.einsum("hii->hi", a), 1e-9)
