@@ -114,8 +114,8 @@ def _visible(pc: F64, k: F64, w: int, h: int) -> tuple[NDArray[np.bool_], F64, F
 
 def _affine(obs: F64, col: F64) -> tuple[F64, F64]:
     """Per channel, a and b minimising |obs - (a col + b)|^2 -> (3,), (3,); a kept in [0.25, 4]. The sums come
-    from one product [1, col, obs]^T [1, col, obs] (3.5x faster than column means and centred products for
-    10^4 points; float64, the same a and b to 1e-12 for colours in [0, 1])."""
+    from one product [1, col, obs]^T [1, col, obs] (faster than column means and centred products;
+    float64, the same a and b to 1e-10 for colours in [0, 1])."""
     n = len(col)
     a7 = np.empty((n, 7))
     a7[:, 0] = 1.0
