@@ -40,6 +40,9 @@ VARIANTS: dict[str, dict[str, Any]] = {
     # the PnP's plan verification at half its hypotheses and kept poses (5,000 / 300 before the photometric choice)
     "plan_5000": {"hypotheses": 5000, "keep": 300},
     "plan_5000_search_1": {"hypotheses": 5000, "keep": 300, "photometric_search_rounds": 1},
+    # more search, now that it is cheaper: a third round; three candidates refined per round
+    "search_3": {"photometric_search_rounds": 3},
+    "search_c3": {"photometric_search_candidates": 3},
     "candidates_1": {"photometric_candidates": 1},
     "candidates_8": {"photometric_candidates": 8},
     "hypotheses_20000": {"hypotheses": 20000, "keep": 600},
