@@ -136,12 +136,17 @@ def _huber(r: F64, delta: float) -> tuple[F64, F64]:
     return cost, np.where(ar <= delta, 1.0, delta / np.maximum(ar, 1e-12))
 
 
+def _level_width(image01: NDArray[np.floating], width: int) -> int:
+    """The width of ``_level``'s image for a level of ``width`` pixels."""
+    return max(8, int(width)) if int(width) < image01.shape[1] else int(image01.shape[1])
+
+
 def _level(image01: NDArray[np.float32], width: int, cv2: Any) -> NDArray[np.float32]:
     """The image at ``width`` pixels (area average; never enlarged), aspect kept, blurred by one pixel."""
     h, w = image01.shape[:2]
-    if width < w:
-        image01 = cv2.resize(image01, (max(8, int(width)), max(8, int(round(h * width / w)))),
-                             interpolation=cv2.INTER_AREA)
+    lw = _level_width(image01, width)
+    if lw < w:
+        image01 = cv2.resize(image01, (lw, max(8, int(round(h * width / w)))), interpolation=cv2.INTER_AREA)
     return cv2.GaussianBlur(image01, (0, 0), 1.0)
 
 
@@ -218,8 +223,9 @@ def refine_photometric(t_cloud_to_camera: F64, image01: NDArray[np.float32], k: 
         sx, sy = img.shape[1] / img_full.shape[1], img.shape[0] / img_full.shape[0]
         kl = np.array([[k[0, 0] * sx, 0, (k[0, 2] + 0.5) * sx - 0.5], [0, k[1, 1] * sy, (k[1, 2] + 0.5) * sy - 0.5],
                        [0, 0, 1.0]])
-        gy, gx = np.gradient(img, axis=(0, 1))
-        stack = np.ascontiguousarray(np.concatenate([img, gx, gy], axis=2))    # one gather for colour + slopes
+        if int(photometric_iterations) > 0:          # (0: only measure the given pose, as polish does)
+            gy, gx = np.gradient(img, axis=(0, 1))
+            stack = np.ascontiguousarray(np.concatenate([img, gx, gy], axis=2))    # one gather for colour + slopes
         if li == len(levels) - 1:
             before, n_before = _cost(t0, pts, col, img, kl, photometric_huber)
         lam = 1e-3
@@ -370,11 +376,6 @@ def finer_than(refine: dict[str, Any], quick_widths: list[int]) -> dict[str, Any
     finer = [w for w in refine.get("photometric_widths", PHOTOMETRIC_DEFAULTS["photometric_widths"])
              if int(w) > max(int(x) for x in quick_widths)]
     return {**refine, "photometric_widths": finer or list(quick_widths)[-1:]}
-
-
-def _level_width(image01: NDArray[np.floating], width: int) -> int:
-    """The width of ``_level``'s image for a level of ``width`` pixels."""
-    return max(8, int(width)) if int(width) < image01.shape[1] else int(image01.shape[1])
 
 
 @dataclass
