@@ -286,20 +286,36 @@ def camera_motion(a: F64, b: F64) -> tuple[float, float]:
     return moved, pose_distance(a, b)[0]
 
 
+def _bilinear_planes(img: NDArray[np.float32]) -> list[tuple[NDArray[np.float32], ...]]:
+    """Per channel of img (h, w, c), four flat (h * w,) tables for bilinear sampling at the flat index
+    i = v0 w + u0: the value at i, the step to i + 1, the value at i + w and the step from there to i + w + 1
+    (the rows past the image's end repeat its last pixel; a sample never reads them). A sample then gathers
+    at i alone, with the same float32 differences as the four-corner form (``_bilinear``)."""
+    h, w, ch = img.shape
+    flat = np.ascontiguousarray(img, np.float32).reshape(-1, ch)
+    below = np.concatenate([flat[w:], np.repeat(flat[-1:], w, 0)])
+    right = np.concatenate([flat[1:], flat[-1:]]) - flat
+    below_right = np.concatenate([below[1:], below[-1:]]) - below
+    return [tuple(np.ascontiguousarray(a[:, c]) for a in (flat, right, below, below_right)) for c in range(ch)]
+
+
 def photometric_scores(poses: F64, image01: NDArray[np.float32], k: F64, points: F64, colors: F64, cv2: Any,
-                       width: int = 80, chunk: int = 128) -> F64:
+                       width: int = 80, chunk: int = 32) -> F64:
     """How well each of H candidate poses (H, 4, 4) explains the image by the cloud's colours -> (H,): the R^2 of
     a per-channel gain / offset fit of the image colours (at ``width`` pixels, blurred) at the points' projections
     to their colours, over the points that land inside the image (-inf under 50 of them; a gain below 0 counts
     as 0). No z-buffer: a coarse test for many poses at once, to choose which to refine. points (n, 3) (a few
-    thousand), colors (n, 3). float32, sums only (one GEMM projects a chunk of poses)."""
+    thousand), colors (n, 3). float32, sums only (one GEMM projects a chunk of poses). ``chunk``: poses at a
+    time; 32 keeps a chunk's (chunk, n) arrays in cache (with the planes, 0.6x the time of 128 poses and four
+    gathers by index; the same scores to 1e-12, the same ranking on development views)."""
     img = _level(np.ascontiguousarray(image01, np.float32), width, cv2)
     h, w = img.shape[:2]
     sx, sy = w / image01.shape[1], h / image01.shape[0]
     fx, fy, cx, cy = (np.float32(x) for x in (k[0, 0] * sx, k[1, 1] * sy, (k[0, 2] + 0.5) * sx - 0.5,
                                                (k[1, 2] + 0.5) * sy - 0.5))
-    planes = [np.ascontiguousarray(img[..., ch]).ravel() for ch in range(3)]
+    planes = _bilinear_planes(img)
     col = np.asarray(colors, np.float32)
+    col64 = col.astype(np.float64)
     pts_t = np.asarray(points, np.float32).T
     poses = np.asarray(poses, np.float64)
     out = np.full(len(poses), -np.inf)
@@ -316,24 +332,21 @@ def photometric_scores(poses: F64, image01: NDArray[np.float32], k: F64, points:
         wgt = (front & (u >= 0.5) & (u <= w - 1.5) & (v >= 0.5) & (v <= h - 1.5)).astype(np.float32)
         u = np.clip(u, 0.0, w - 1.000001)
         v = np.clip(v, 0.0, h - 1.000001)
-        u0, v0 = np.minimum(u.astype(np.int64), w - 2), np.minimum(v.astype(np.int64), h - 2)
+        u0, v0 = np.minimum(u.astype(np.int32), w - 2), np.minimum(v.astype(np.int32), h - 2)
         du, dv = u - u0.astype(np.float32), v - v0.astype(np.float32)           # float32 throughout
         i = v0 * w + u0
-        i1, iw = i + 1, i + w
-        iw1 = iw + 1
         n = wgt.sum(1, dtype=np.float64)
         so, soo, soc = (np.zeros((hh, 3)) for _ in range(3))
-        for ch in range(3):                                               # planar: one channel at a time
-            f = planes[ch]
+        for ch, (f, right, below, below_right) in enumerate(planes):      # planar: one channel at a time
             top = np.take(f, i)
-            top += (np.take(f, i1) - top) * du
-            bot = np.take(f, iw)
-            bot += (np.take(f, iw1) - bot) * du
+            top += np.take(right, i) * du
+            bot = np.take(below, i)
+            bot += np.take(below_right, i) * du
             obs = top + (bot - top) * dv                                  # (hh, n)
             ow = obs * wgt
             so[:, ch], soo[:, ch] = ow.sum(1, dtype=np.float64), (ow * obs).sum(1, dtype=np.float64)
-            soc[:, ch] = ow.astype(np.float64) @ col[:, ch].astype(np.float64)
-        sc, scc = wgt.astype(np.float64) @ col, wgt.astype(np.float64) @ (col.astype(np.float64) ** 2)
+            soc[:, ch] = ow.astype(np.float64) @ col64[:, ch]
+        sc, scc = wgt.astype(np.float64) @ col, wgt.astype(np.float64) @ (col64 ** 2)
         nn = np.maximum(n, 1.0)[:, None]
         sxx, syy, sxy = scc - sc * sc / nn, soo - so * so / nn, soc - so * sc / nn    # centred, per channel
         a = np.clip(sxy / np.maximum(sxx, 1e-6 * nn), 0.0, 4.0)

@@ -292,7 +292,25 @@ def _so3_exp(w: F64) -> F64:
 
 
 def refine_many(rs: F64, ts: F64, obj: F64, img: F64, kk: F64, masks: NDArray[np.bool_], iterations: int = 20,
-                min_z: float = 1e-6) -> tuple[F64, F64]:
+                min_z: float = 1e-6, group: int = 128) -> tuple[F64, F64]:
+    """``_refine_batch`` over groups of ``group`` poses of similar inlier counts (sorted by count): each group is
+    padded only to its own largest count, and its arrays stay in cache (on development views, the kept poses'
+    counts differ by 2x, so one batch padded to the largest did about twice the work). 0: one batch. A group
+    stops on its own when none of its poses can improve, so a pose's result can differ from the one-batch run
+    by the last damped steps (below 1e-9 on development views)."""
+    masks = np.asarray(masks, bool)
+    if group <= 0 or len(masks) <= group:
+        return _refine_batch(rs, ts, obj, img, kk, masks, iterations, min_z)
+    r_out, t_out = np.array(rs, np.float64), np.array(ts, np.float64)
+    order = np.argsort(masks.sum(1), kind="stable")
+    for g0 in range(0, len(order), int(group)):
+        sel = order[g0:g0 + int(group)]
+        r_out[sel], t_out[sel] = _refine_batch(r_out[sel], t_out[sel], obj, img, kk, masks[sel], iterations, min_z)
+    return r_out, t_out
+
+
+def _refine_batch(rs: F64, ts: F64, obj: F64, img: F64, kk: F64, masks: NDArray[np.bool_], iterations: int = 20,
+                  min_z: float = 1e-6) -> tuple[F64, F64]:
     """Levenberg-Marquardt on the reprojection error for H poses at once, pose h on the pairs masks[h] (H, n)
     -> refined rotations (H, 3, 3) and translations (H, 3). The step is a left perturbation of the camera-frame
     points (q -> q + w x q + d), with Marquardt's damping of the diagonal; a step is taken only where it lowers
@@ -375,9 +393,10 @@ def _refine(r: F64, t: F64, obj: F64, img: F64, kk: F64, cv2: Any) -> tuple[F64,
 def plan_pnp(plan: NDArray[np.floating], pixels: F64, points: F64, kk: F64, threshold_px: float, seed: int,
              cv2: Any, hypotheses: int = 5000, keep: int = 300, per_row: int = 2, score_top: int = 8,
              sigma_frac: float = 0.5, polish_rounds: int = 2, min_inliers: int = 6,
-             chunk: int = 512) -> PlanPose:
+             chunk: int = 64) -> PlanPose:
     """Pose of the cloud in the camera from plan (P, M), patch centres (P, 2) and superpoints (M, 3).
-    ``chunk``: poses counted at a time (keeps the counting step's arrays in cache)."""
+    ``chunk``: poses counted at a time (64 keeps the counting step's arrays in cache: the same counts, and on 8
+    benchmark views the pose stage took 0.9x its time with 512)."""
     plan = np.asarray(plan, np.float64)
     rng = np.random.default_rng([int(seed) % (2 ** 32), 7])
     tj, tm = heaviest(plan, max(int(per_row), int(score_top)))          # one stable sort for both uses

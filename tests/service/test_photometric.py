@@ -121,6 +121,26 @@ def test_scores_rank_the_true_pose_first_and_equal_a_direct_fit(rng):
     a, b = _affine(obs, col[pick][ins])
     r2 = 1 - ((obs - a * col[pick][ins] - b) ** 2).sum() / ((obs - obs.mean(0)) ** 2).sum()
     assert sc[1] == pytest.approx(r2, abs=1e-4)
+    # poses scored a chunk at a time: the chunk changes only the products' rounding (BLAS blocks by size)
+    for chunk in (1, 3, 128):
+        np.testing.assert_allclose(photometric_scores(poses, img, K, cloud[pick], col[pick], cv2, width=160,
+                                                      chunk=chunk), sc, rtol=1e-12, atol=1e-12)
+
+
+def test_bilinear_planes_sample_what_the_four_corners_give(rng):
+    """One gather per table at i = v0 w + u0 (value, step right, value below, its step right) gives the
+    four-corner bilinear sample bit for bit, up to the last row and column a sample can read."""
+    from service.pipeline.photometric import _bilinear_planes
+    img = rng.random((30, 40, 3), dtype=np.float32)
+    u = np.concatenate([rng.uniform(0, 39, 500), [0.0, 38.999, 39.0, 0.5]])
+    v = np.concatenate([rng.uniform(0, 29, 500), [0.0, 28.999, 29.0, 28.5]])
+    u0, v0 = np.minimum(u.astype(np.int64), 38), np.minimum(v.astype(np.int64), 28)
+    du, dv = (u - u0).astype(np.float32), (v - v0).astype(np.float32)
+    i = v0 * 40 + u0
+    ref = _bilinear(img, u, v)
+    for ch, (f, right, below, below_right) in enumerate(_bilinear_planes(img)):
+        top = f[i] + right[i] * du
+        np.testing.assert_array_equal(top + (below[i] + below_right[i] * du - top) * dv, ref[:, ch])
 
 
 def test_scores_of_a_pose_that_sees_nothing_are_minus_infinity(rng):

@@ -143,6 +143,16 @@ def test_refine_many_reaches_opencvs_levenberg_marquardt(rng):
         theirs = (reprojection_many(cv2.Rodrigues(rv)[0][None], tv.reshape(1, 3), obj, img, kk)[0] ** 2)[masks[h]].sum()
         assert mine[h] <= theirs * (1 + 1e-6) + 1e-9 and mine[h] < start[h]
     np.testing.assert_allclose(np.einsum("hij,hkj->hik", r, r), np.tile(np.eye(3), (40, 1, 1)), atol=1e-9)
+    # in groups of similar inlier counts (each padded to its own largest): the same poses, up to the last damped
+    # steps of a group that stopped on its own
+    for group in (8, 16):
+        rg, tg = refine_many(rs, ts, obj, img, kk, masks, group=group)
+        np.testing.assert_allclose(rg, r, atol=1e-8)
+        np.testing.assert_allclose(tg, t, atol=1e-8)
+    r1, t1 = refine_many(rs, ts, obj, img, kk, masks, group=0)             # 0: one batch
+    r40, t40 = refine_many(rs, ts, obj, img, kk, masks, group=40)          # as large as the batch: one batch too
+    np.testing.assert_array_equal(r1, r40)
+    np.testing.assert_array_equal(t1, t40)
 
 
 def test_plan_support_prefers_the_true_pose(rng):
@@ -170,6 +180,9 @@ def test_plan_pnp_finds_the_pose_where_the_heaviest_matches_are_mostly_wrong(rng
     assert (e[~good] < 4.0).mean() > 0.5
     again = plan_pnp(plan, pix, sp, K160.matrix(), 4.0, seed=3, cv2=cv2, hypotheses=3000)
     np.testing.assert_array_equal(again.transformation, r.transformation)   # same seed, same answer
+    # the counting step's chunk (poses counted at a time) changes the arrays' size only, not one count
+    other = plan_pnp(plan, pix, sp, K160.matrix(), 4.0, seed=3, cv2=cv2, hypotheses=3000, chunk=7)
+    np.testing.assert_array_equal(other.transformation, r.transformation)
 
 
 def test_associate_takes_each_patchs_superpoint_that_fits_the_pose(rng):
