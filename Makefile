@@ -20,7 +20,7 @@ install-dev: $(BIN)/python
 	$(BIN)/pip install -q -e '.[train,test]'
 
 serve: install-service            ## serve the committed model on 127.0.0.1:8000
-	DIFFREG_MODEL_DIR=$(MODEL) $(BIN)/python -m service --host $(HOST) --port $(PORT)
+	DIFFREG_MODEL_DIR=$(MODEL) OPENBLAS_NUM_THREADS=$${OPENBLAS_NUM_THREADS:-1} $(BIN)/python -m service --host $(HOST) --port $(PORT)
 
 system-deps:                      ## nginx, docker-compose, chromium for the deployment and browser tests (Debian, root)
 	@if { ! command -v nginx >/dev/null 2>&1 && [ ! -x /usr/sbin/nginx ]; } || ! command -v docker-compose >/dev/null 2>&1 \
