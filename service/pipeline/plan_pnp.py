@@ -294,10 +294,10 @@ def _so3_exp(w: F64) -> F64:
 def refine_many(rs: F64, ts: F64, obj: F64, img: F64, kk: F64, masks: NDArray[np.bool_], iterations: int = 20,
                 min_z: float = 1e-6, group: int = 128) -> tuple[F64, F64]:
     """``_refine_batch`` over groups of ``group`` poses of similar inlier counts (sorted by count): each group is
-    padded only to its own largest count, and its arrays stay in cache (on development views, the kept poses'
-    counts differ by 2x, so one batch padded to the largest did about twice the work). 0: one batch. A group
-    stops on its own when none of its poses can improve, so a pose's result can differ from the one-batch run
-    by the last damped steps (below 1e-9 on development views)."""
+    padded only to its own largest count, and its arrays stay in cache (one batch padded to the largest count
+    did 1.5-2x the work needed on development views). 0: one batch. A group stops on its own when none of its
+    poses can improve, so a pose's result can differ from the one-batch run by the last damped steps (below
+    1e-8 on 8 benchmark views, where the route's answers moved by 4e-8 at most)."""
     masks = np.asarray(masks, bool)
     if group <= 0 or len(masks) <= group:
         return _refine_batch(rs, ts, obj, img, kk, masks, iterations, min_z)
