@@ -50,6 +50,16 @@ VARIANTS: dict[str, dict[str, Any]] = {
     # plan, whose hypotheses join the pool the photometric choice picks from
     "shifts_2": {"grid_shifts": [[0, 0], [4, 4]]},
     "shifts_2_h5000": {"grid_shifts": [[0, 0], [4, 4]], "hypotheses": 5000, "keep": 300},
+    # the plan's support in the choice (explained + w * support / best support), and the PnP's own pick refined too;
+    # served since session 29: the pick and w = 0.6. no_plan: the choice by the colours alone, as before
+    "no_plan": {"photometric_plan_weight": 0.0, "photometric_with_pick": False},
+    "plan_w0.15": {"photometric_plan_weight": 0.15, "photometric_with_pick": False},
+    "plan_w0.3": {"photometric_plan_weight": 0.3, "photometric_with_pick": False},
+    "plan_w0.6": {"photometric_plan_weight": 0.6, "photometric_with_pick": False},
+    "pick": {"photometric_with_pick": True, "photometric_plan_weight": 0.0},
+    "pick_plan_w0.3": {"photometric_with_pick": True, "photometric_plan_weight": 0.3},
+    "pick_plan_w0.6": {"photometric_with_pick": True, "photometric_plan_weight": 0.6},
+    "plan_w1.0": {"photometric_plan_weight": 1.0, "photometric_with_pick": False},
 }
 
 

@@ -664,6 +664,7 @@ class ImageToCloudPipeline:
         best: tuple[float, F64 | None, F64] = (-1.0, None, np.zeros((0, 3)))
         cv2 = _cv2() if cfg["method"] == "plan" else None
         hyps: list[F64] = []                                               # every chain's refined hypotheses
+        hyp_support: list[F64] = []                                        # and their plan support
         best_plan, pix_full = mp.plans[0], mp.plan_pixels[0]               # the best chain's plan and grid
         for kk, (plan, pix) in enumerate(zip(mp.plans, mp.plan_pixels)):
             tick("pose", kk, len(mp.plans))
@@ -675,6 +676,7 @@ class ImageToCloudPipeline:
                     corr = mutual_max(plan, float(cfg["min_confidence"]))
                 elif pp.refined is not None:
                     hyps.append(pp.refined)
+                    hyp_support.append(np.asarray(pp.refined_scores, np.float64))
             else:                                                          # method "ransac" (or no OpenCV)
                 corr = mutual_max(plan, float(cfg["min_confidence"]))
                 i, j = corr[:, 0].astype(np.int64), corr[:, 1].astype(np.int64)
@@ -692,7 +694,10 @@ class ImageToCloudPipeline:
             poses = np.concatenate([t_c[None]] + hyps)                     # the PnP's pick first
             img01, pts_c, col = image.astype(np.float32) / 255.0, cloud - c, np.asarray(colors, np.float64)
             rounds = int(cfg["photometric_search_rounds"])
+            support = (np.concatenate([[best[0]]] + hyp_support) if len(hyp_support) == len(hyps) and cv2 is not None
+                       else None)                                         # aligned with poses (method "plan")
             ch = choose_and_refine(poses, img01, k.matrix(), pts_c, col, cv2p, seed=seed, refine_fully=rounds <= 0,
+                                   support=support,
                                    **{key: cfg[key] for key in CHOICE_DEFAULTS},
                                    **{key: cfg[key] for key in PHOTOMETRIC_DEFAULTS})
             pr = ch.refinement

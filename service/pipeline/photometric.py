@@ -47,8 +47,14 @@ PHOTOMETRIC_DEFAULTS = {"photometric_widths": [160, 320], "photometric_iteration
 # On 60 development views (bench/i2c_choice_probe.py) this took route matching from 23 to 36 right poses; 1
 # candidate 26, 8 candidates 35 (docs/findings.md)
 DISTINCT_M, DISTINCT_DEG = 0.2, 10.0     # poses closer than this in translation and rotation count as one
+# plan_weight: the choice's criterion is explained + plan_weight * (the hypothesis' plan support / the best support),
+# so that where the colours explain little either way the matcher's plan can decide; with_pick: the PnP's own pick
+# (the best supported pose) is refined too when no candidate agrees with it. On 120 development views (diffreg-i2c
+# 0.2.5, bench/i2c_choice_probe.py): 85 right without either, 87 with weights 0.15 or 0.3 (2 gained, 0 lost), 86 at
+# 0.6, 84 at 1.0; with the pick and 0.6, 88 (4 gained, 1 lost), served (bench/results/i2c_choice_probe-120-plan*-0.2.5.json)
 CHOICE_DEFAULTS = {"photometric_candidates": 4, "photometric_score_points": 2000, "photometric_score_width": 80,
-                   "photometric_quick_points": 5000, "photometric_quick_widths": [160]}
+                   "photometric_quick_points": 5000, "photometric_quick_widths": [160],
+                   "photometric_plan_weight": 0.6, "photometric_with_pick": True}
 # the search around the answer (polish): a pose a few degrees off often sits in a local minimum of the photometric
 # cost that a start nearby escapes. Each round scores ``photometric_search_poses`` poses near the answer so far (the
 # camera turned about its centre by up to ``photometric_search_deg``, its centre moved by N(0, photometric_search_m^2)
@@ -406,7 +412,9 @@ class Choice:
 def choose_and_refine(poses: F64, image01: NDArray[np.float32], k: F64, points: F64, colors: F64, cv2: Any,
                       seed: int = 0, photometric_candidates: int = 4, photometric_score_points: int = 2000,
                       photometric_score_width: int = 80, photometric_quick_points: int = 5000,
-                      photometric_quick_widths: list[int] = (160,), refine_fully: bool = True, **refine: Any) -> Choice:
+                      photometric_quick_widths: list[int] = (160,), refine_fully: bool = True,
+                      support: F64 | None = None, photometric_plan_weight: float = 0.6,
+                      photometric_with_pick: bool = True, **refine: Any) -> Choice:
     """Pick among H pose hypotheses (H, 4, 4), the PnP's own pick first, by the image, then refine the pick.
 
     1. every hypothesis is scored by ``photometric_scores`` (R^2 of the colours, coarse image, no z-buffer);
@@ -416,20 +424,28 @@ def choose_and_refine(poses: F64, image01: NDArray[np.float32], k: F64, points: 
        0: step 3 on poses[0] only (the PnP's pick). ``refine_fully`` False: no step 3 where a quick refinement was kept;
        the Choice's refinement is then that quick one (``polish`` goes on from it: a full refinement here would
        be done twice).
-    ``refine``: refine_photometric's settings for the full refinement."""
+    ``support`` (H,): each hypothesis' plan support (plan_pnp's scores), read with ``photometric_plan_weight`` and
+    ``photometric_with_pick`` (see CHOICE_DEFAULTS). ``refine``: refine_photometric's settings for the full
+    refinement."""
     poses = np.asarray(poses, np.float64)
     if int(photometric_candidates) <= 0 or len(poses) == 1:
         return Choice(refine_photometric(poses[0], image01, k, points, colors, cv2, seed=seed, **refine),
                       poses[0], poses[0], 0, 0, -1)
     cand = best_distinct(poses, image01, k, points, colors, cv2, np.random.default_rng([seed, 11]),
                          photometric_candidates, photometric_score_points, photometric_score_width)
+    if photometric_with_pick and not any(agrees(poses[0], poses[j], DISTINCT_DEG, DISTINCT_M) for j in cand):
+        cand.append(0)
+    prior = np.zeros(len(poses))
+    if support is not None and float(photometric_plan_weight) != 0.0:
+        sup = np.asarray(support, np.float64)
+        prior = float(photometric_plan_weight) * sup / max(float(sup.max()), 1e-12)
     quick_kw = quick_settings(refine, photometric_quick_points, photometric_quick_widths)
     best: tuple[float, int, F64] = (-np.inf, 0, poses[cand[0]])
     quick: PhotometricResult | None = None
     for rank, i in enumerate(cand):
         q = refine_photometric(poses[i], image01, k, points, colors, cv2, seed=seed, **quick_kw)
-        if keep_refined(q) and q.explained > best[0]:
-            best, quick = (q.explained, rank, q.transformation), q
+        if keep_refined(q) and q.explained + prior[i] > best[0]:
+            best, quick = (q.explained + prior[i], rank, q.transformation), q
     explained, rank, start = best
     if quick is not None and not refine_fully:
         return Choice(quick, poses[cand[rank]], start, len(poses), len(cand), rank)

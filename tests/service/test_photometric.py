@@ -255,3 +255,26 @@ def test_choice_hands_its_quick_refinement_to_the_search(rng):
     np.testing.assert_array_equal(at_start.transformation, quick.start)
     assert got.cost_before == at_start.cost_before and got.visible_before == at_start.visible_before
     assert isinstance(got.search_improved, bool)
+
+
+def test_the_plans_support_can_outweigh_the_colours_and_the_pick_can_join_the_candidates(rng):
+    """The choice's criterion is explained + plan_weight * support / best support: at weight 0 the
+    colours choose the hypothesis near the truth; a plan that supports another ten times more, weighted heavily,
+    chooses that one. with_pick (served): the PnP's own pick (poses[0]) is refined too when no candidate agrees
+    with it."""
+    img, cloud, col, gt = wall_scene(rng)
+    near, other = perturb(gt, 1.0, 0.03), perturb(gt, 12.0, 0.3)       # distinct: 10 degrees / 0.2 m apart
+    poses = np.stack([other, near])
+    support = np.array([10.0, 1.0])
+    by_colour = choose_and_refine(poses, img, K, cloud, col, cv2, photometric_candidates=2, support=support,
+                                  photometric_plan_weight=0.0)
+    np.testing.assert_array_equal(by_colour.hypothesis, near)
+    by_plan = choose_and_refine(poses, img, K, cloud, col, cv2, photometric_candidates=2, support=support,
+                                photometric_plan_weight=5.0)
+    np.testing.assert_array_equal(by_plan.hypothesis, other)
+    # the pick (poses[0], 8 degrees off) scores below the near one: one candidate refines only near; with_pick both
+    three = np.stack([perturb(gt, 8.0, 0.25), near, perturb(gt, -15.0, 0.5)])
+    one = choose_and_refine(three, img, K, cloud, col, cv2, photometric_candidates=1, photometric_with_pick=False)
+    both = choose_and_refine(three, img, K, cloud, col, cv2, photometric_candidates=1, photometric_with_pick=True)
+    assert one.refined == 1 and both.refined == 2
+    np.testing.assert_array_equal(both.hypothesis, near)                # the colours still choose
