@@ -230,9 +230,10 @@ class PhotometricRefinement(BaseModel):
     turned_deg: float = Field(..., description="how far it turned the camera")
     hypotheses_scored: int = Field(0, description="PnP hypotheses scored by how well the cloud's colours explain "
                                    "the image (coarse); moved / turned_deg are from the chosen one")
-    candidates_refined: int = Field(0, description="the best distinct ones refined quickly, to choose between them")
-    chosen_rank: int = Field(-1, description="the chosen candidate's rank by that score (0 = best; -1 = no choice, "
-                             "the PnP's own pick)")
+    candidates_refined: int = Field(0, description="the best distinct ones refined quickly, to choose between them "
+                                    "(and the PnP's own pick, where none of them agrees with it)")
+    chosen_rank: int = Field(-1, description="the chosen candidate's rank by that score (0 = best; the PnP's own "
+                             "pick, where it was added, ranks last; -1 = no choice, the PnP's own pick)")
     changed_hypothesis: bool = Field(False, description="true when the chosen hypothesis is another pose than the "
                                      "one the PnP verification picked (more than 0.2 m or 10 degrees from it)")
     search_rounds: int = Field(0, description="rounds of the search around the chosen pose (pose.photometric_search_"
