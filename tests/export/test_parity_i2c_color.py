@@ -113,7 +113,7 @@ def test_http_colour_model_takes_a_coloured_ply(client, sample) -> None:
     if body["registered"]:                     # a coloured cloud: the pose went through the photometric refinement
         p = body["photometric_refinement"]
         assert {"kept", "visible_points", "moved", "turned_deg"} <= set(p) and isinstance(p["kept"], bool)
-        assert p["hypotheses_scored"] >= 1 and 1 <= p["candidates_refined"] <= 4         # the image's choice
+        assert p["hypotheses_scored"] >= 1 and 1 <= p["candidates_refined"] <= 5   # the 4 best distinct + the pick
         assert -1 <= p["chosen_rank"] < p["candidates_refined"] and isinstance(p["changed_hypothesis"], bool)
         assert p["search_rounds"] == 2 and isinstance(p["search_improved"], bool)    # the search around it
     assert 1 <= body["num_chains"] <= 3                                  # chains stop at a repeated plan
