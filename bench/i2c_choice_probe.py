@@ -60,6 +60,9 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "pick_plan_w0.3": {"photometric_with_pick": True, "photometric_plan_weight": 0.3},
     "pick_plan_w0.6": {"photometric_with_pick": True, "photometric_plan_weight": 0.6},
     "plan_w1.0": {"photometric_plan_weight": 1.0, "photometric_with_pick": False},
+    # more of the best supported hypotheses among the candidates (with the pick and w = 0.6)
+    "plan_cand_2": {"photometric_plan_candidates": 2},
+    "plan_cand_4": {"photometric_plan_candidates": 4},
 }
 
 

@@ -51,10 +51,12 @@ DISTINCT_M, DISTINCT_DEG = 0.2, 10.0     # poses closer than this in translation
 # so that where the colours explain little either way the matcher's plan can decide; with_pick: the PnP's own pick
 # (the best supported pose) is refined too when no candidate agrees with it. On 120 development views (diffreg-i2c
 # 0.2.5, bench/i2c_choice_probe.py): 85 right without either, 87 with weights 0.15 or 0.3 (2 gained, 0 lost), 86 at
-# 0.6, 84 at 1.0; with the pick and 0.6, 88 (4 gained, 1 lost), served (bench/results/i2c_choice_probe-120-plan*-0.2.5.json)
+# 0.6, 84 at 1.0; with the pick and 0.6, 88 (4 gained, 1 lost), served (bench/results/i2c_choice_probe-120-plan*-0.2.5.json).
+# plan_candidates: that many more of the best supported hypotheses as candidates; 2 or 4: 89, one view over the
+# 0.1 m line (0.167 -> 0.098 m), for one or three more refinements a view: off
 CHOICE_DEFAULTS = {"photometric_candidates": 4, "photometric_score_points": 2000, "photometric_score_width": 80,
                    "photometric_quick_points": 5000, "photometric_quick_widths": [160],
-                   "photometric_plan_weight": 0.6, "photometric_with_pick": True}
+                   "photometric_plan_weight": 0.6, "photometric_with_pick": True, "photometric_plan_candidates": 0}
 # the search around the answer (polish): a pose a few degrees off often sits in a local minimum of the photometric
 # cost that a start nearby escapes. Each round scores ``photometric_search_poses`` poses near the answer so far (the
 # camera turned about its centre by up to ``photometric_search_deg``, its centre moved by N(0, photometric_search_m^2)
@@ -401,7 +403,7 @@ def finer_than(refine: dict[str, Any], quick_widths: list[int]) -> dict[str, Any
 class Choice:
     """What choose_and_refine did."""
 
-    refinement: PhotometricResult    # the full refinement of the chosen start
+    refinement: PhotometricResult    # the full refinement of the chosen start, measured against the hypothesis
     hypothesis: F64                  # (4, 4) the chosen hypothesis, as the PnP gave it
     start: F64                       # (4, 4) where the full refinement started (the hypothesis, quick-refined)
     scored: int                      # hypotheses scored
@@ -414,18 +416,22 @@ def choose_and_refine(poses: F64, image01: NDArray[np.float32], k: F64, points: 
                       photometric_score_width: int = 80, photometric_quick_points: int = 5000,
                       photometric_quick_widths: list[int] = (160,), refine_fully: bool = True,
                       support: F64 | None = None, photometric_plan_weight: float = 0.6,
-                      photometric_with_pick: bool = True, **refine: Any) -> Choice:
+                      photometric_with_pick: bool = True, photometric_plan_candidates: int = 0,
+                      **refine: Any) -> Choice:
     """Pick among H pose hypotheses (H, 4, 4), the PnP's own pick first, by the image, then refine the pick.
 
     1. every hypothesis is scored by ``photometric_scores`` (R^2 of the colours, coarse image, no z-buffer);
-    2. the ``photometric_candidates`` best distinct ones (0.2 m / 10 degrees apart) get a quick refinement;
-    3. the one whose kept quick refinement explains most (the first, when none was kept) is refined fully from
-       where its quick refinement ended (at the levels finer than the quick one's only). ``photometric_candidates``
+    2. the ``photometric_candidates`` best distinct ones (0.2 m / 10 degrees apart), and the pick where none of
+       them agrees with it, get a quick refinement;
+    3. the one whose kept quick refinement explains most, plus its plan bonus (the first, when none was kept), is
+       refined fully from where its quick refinement ended (at the levels finer than the quick one's only), and
+       measured against the hypothesis it came from. ``photometric_candidates``
        0: step 3 on poses[0] only (the PnP's pick). ``refine_fully`` False: no step 3 where a quick refinement was kept;
        the Choice's refinement is then that quick one (``polish`` goes on from it: a full refinement here would
        be done twice).
     ``support`` (H,): each hypothesis' plan support (plan_pnp's scores), read with ``photometric_plan_weight`` and
-    ``photometric_with_pick`` (see CHOICE_DEFAULTS). ``refine``: refine_photometric's settings for the full
+    ``photometric_with_pick`` (see CHOICE_DEFAULTS); ``photometric_plan_candidates``: that many more candidates, the
+    best supported hypotheses that agree with no candidate so far. ``refine``: refine_photometric's settings for the full
     refinement."""
     poses = np.asarray(poses, np.float64)
     if int(photometric_candidates) <= 0 or len(poses) == 1:
@@ -435,6 +441,14 @@ def choose_and_refine(poses: F64, image01: NDArray[np.float32], k: F64, points: 
                          photometric_candidates, photometric_score_points, photometric_score_width)
     if photometric_with_pick and not any(agrees(poses[0], poses[j], DISTINCT_DEG, DISTINCT_M) for j in cand):
         cand.append(0)
+    if support is not None and int(photometric_plan_candidates) > 0:
+        added = 0
+        for i in np.argsort(-np.asarray(support, np.float64), kind="stable"):
+            if added >= int(photometric_plan_candidates):
+                break
+            if not any(agrees(poses[i], poses[j], DISTINCT_DEG, DISTINCT_M) for j in cand):
+                cand.append(int(i))
+                added += 1
     prior = np.zeros(len(poses))
     if support is not None and float(photometric_plan_weight) != 0.0:
         sup = np.asarray(support, np.float64)
@@ -449,10 +463,18 @@ def choose_and_refine(poses: F64, image01: NDArray[np.float32], k: F64, points: 
     explained, rank, start = best
     if quick is not None and not refine_fully:
         return Choice(quick, poses[cand[rank]], start, len(poses), len(cand), rank)
-    if np.isfinite(explained):                      # quick-refined: the full refinement skips the levels it did
-        refine = finer_than(refine, photometric_quick_widths)
+    if not np.isfinite(explained):
+        full = refine_photometric(start, image01, k, points, colors, cv2, seed=seed, **refine)
+        return Choice(full, poses[cand[rank]], start, len(poses), len(cand), rank)
+    refine = finer_than(refine, photometric_quick_widths)   # quick-refined: the full refinement skips its levels
     full = refine_photometric(start, image01, k, points, colors, cv2, seed=seed, **refine)
-    return Choice(full, poses[cand[rank]], start, len(poses), len(cand), rank)
+    # measured against the chosen hypothesis, as polish does: keep_refined then asks "better than the hypothesis?"
+    # (against the quick start, a refinement of an already converged pose can end a hair above its cost)
+    hyp = poses[cand[rank]]
+    m = refine_photometric(hyp, image01, k, points, colors, cv2, seed=seed, **{**refine, "photometric_iterations": 0})
+    moved, turned = camera_motion(hyp, full.transformation)
+    full = replace(full, cost_before=m.cost_before, visible_before=m.visible_before, moved_m=moved, turned_deg=turned)
+    return Choice(full, hyp, start, len(poses), len(cand), rank)
 
 
 def keep_refined(r: PhotometricResult, min_visible_share: float = 0.5) -> bool:
