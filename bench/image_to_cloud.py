@@ -53,8 +53,9 @@ def _threads_from_argv() -> str:
 
 os.environ.setdefault("OMP_NUM_THREADS", _threads_from_argv())   # Open3D's OpenMP, before it is imported
 # numpy's OpenBLAS on one thread, as the deployments (docker/compose.yaml, deploy/k8s) and `make serve` run it: its
-# GEMMs here are small, and on 8 benchmark views a second BLAS thread took 25 % more CPU for a slower route matching
-# (median request 1.80-1.86 s against 1.95-1.97 s, three runs each, session 29); RGB-D was the same within the noise
+# GEMMs here are small, and in scratch A/B runs on 8 benchmark views a second BLAS thread took 25 % more CPU for a
+# slower route matching (median request 1.80-1.86 s against 1.95-1.97 s, three runs each, session 29); RGB-D was
+# the same within the noise
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
@@ -420,7 +421,8 @@ def main() -> None:
         "depth_model": None if depth_dir is None else {k: models["image_to_cloud"]["rgb"]["routes"]["depth"][k]
                                                        for k in ("model_name", "version")},
         "num_hypotheses": args.hypotheses or "server default", "ort_threads": args.threads,
-        "omp_num_threads": os.environ.get("OMP_NUM_THREADS"), "openblas_num_threads": os.environ.get("OPENBLAS_NUM_THREADS"),
+        "omp_num_threads": os.environ.get("OMP_NUM_THREADS"),
+        "openblas_num_threads": os.environ.get("OPENBLAS_NUM_THREADS"),
         "image_size": [args.width, args.height],
         "cloud_points": args.cloud_points, "max_superpoints": args.max_superpoints or "manifest",
         "synthetic_views": f"models.data.rgbd.TEST_SEEDS[{args.start}:{args.start + args.samples}]",
