@@ -63,6 +63,8 @@ VARIANTS: dict[str, dict[str, Any]] = {
     # more of the best supported hypotheses among the candidates (with the pick and w = 0.6)
     "plan_cand_2": {"photometric_plan_candidates": 2},
     "plan_cand_4": {"photometric_plan_candidates": 4},
+    "pick_plan_w1.0": {"photometric_plan_weight": 1.0},
+    "candidates_6": {"photometric_candidates": 6},
 }
 
 
