@@ -41,21 +41,15 @@ NEAR_DEG, NEAR_M = 10.0, 0.3
 def near_hypotheses(args: tuple[Any, ...], kw: dict[str, Any], t_true: np.ndarray) -> dict[str, int]:
     """The raw P3P hypotheses of one plan_pnp call (its positional args and settings): how many, how many near
     t_true (centred cloud frame), and the best count rank among those (-1: none)."""
-    from service.pipeline import plan_pnp as pp
+    from service.pipeline.plan_pnp import counted_hypotheses
     plan, pix, sp, kk, thr, seed = args[:6]
-    plan = np.asarray(plan, np.float64)
-    tj, tm = pp.heaviest(plan, max(int(kw["per_row"]), int(kw["score_top"])))
-    cand = pp._rows(tj[:, :int(kw["per_row"])], tm[:, :int(kw["per_row"])])
-    ci, cj = cand[:, 0].astype(np.int64), cand[:, 1].astype(np.int64)
-    obj, img = sp[cj], pix[ci]
-    rng = np.random.default_rng([int(seed) % (2 ** 32), 7])                  # plan_pnp's own draw
-    rs, ts = pp.p3p_poses(obj, img, kk, pp.draw_triples(ci, cand[:, 2], int(kw["hypotheses"]), rng))
-    counts = np.concatenate([pp._patch_hits(pp.inlier_mask(rs[c:c + 64], ts[c:c + 64], obj, img, kk, thr),
-                                            int(kw["per_row"])) for c in range(0, len(rs), 64)])
+    rh = counted_hypotheses(np.asarray(plan, np.float64), pix, sp, kk, thr, seed, int(kw["hypotheses"]),
+                            int(kw["per_row"]), int(kw["score_top"]))     # plan_pnp's own draw and count
+    rs, ts = rh.rs, rh.ts
     turn = np.degrees(np.arccos(np.clip((np.einsum("hij,ij->h", rs, t_true[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
     centres = -np.einsum("hji,hj->hi", rs, ts)
     near = (turn < NEAR_DEG) & (np.linalg.norm(centres + t_true[:3, :3].T @ t_true[:3, 3], axis=1) < NEAR_M)
-    rank = np.argsort(np.argsort(-counts, kind="stable"), kind="stable")
+    rank = np.argsort(np.argsort(-rh.counts, kind="stable"), kind="stable")
     return {"hypotheses": int(len(rs)), "near_truth": int(near.sum()),
             "best_near_rank": int(rank[near].min()) if near.any() else -1}
 

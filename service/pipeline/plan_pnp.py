@@ -390,6 +390,35 @@ def _refine(r: F64, t: F64, obj: F64, img: F64, kk: F64, cv2: Any) -> tuple[F64,
     return (r2, t2) if np.isfinite(r2).all() and np.isfinite(t2).all() else (r, t)
 
 
+@dataclass
+class CountedHypotheses:
+    """plan_pnp's first steps: the P3P hypotheses and how many patches each explains."""
+
+    rs: F64                           # (H, 3, 3) rotations
+    ts: F64                           # (H, 3) translations
+    counts: NDArray[np.int64]         # (H,) patches with a candidate within the threshold
+    obj: F64                          # (P * per_row, 3) the candidates' superpoints
+    img: F64                          # (P * per_row, 2) and their patches' pixels
+    heavy: tuple[NDArray[np.int64], F64]   # every patch's score_top heaviest superpoints and masses
+
+
+def counted_hypotheses(plan: F64, pixels: F64, points: F64, kk: F64, threshold_px: float, seed: int,
+                       hypotheses: int, per_row: int, score_top: int, chunk: int = 64) -> CountedHypotheses:
+    """Candidates (every patch's ``per_row`` heaviest superpoints), ``hypotheses`` triples drawn by their mass
+    (seeded by ``seed``), their P3P poses, and each pose's count (``chunk`` poses at a time)."""
+    rng = np.random.default_rng([int(seed) % (2 ** 32), 7])
+    tj, tm = heaviest(plan, max(int(per_row), int(score_top)))          # one stable sort for both uses
+    n_row, n_top = (max(1, min(int(x), tj.shape[1])) for x in (per_row, score_top))
+    cand = _rows(tj[:, :n_row], tm[:, :n_row])
+    ci, cj = cand[:, 0].astype(np.int64), cand[:, 1].astype(np.int64)
+    obj, img = points[cj], pixels[ci]
+    rs, ts = p3p_poses(obj, img, kk, draw_triples(ci, cand[:, 2], hypotheses, rng))
+    counts = (np.concatenate([_patch_hits(inlier_mask(rs[c:c + chunk], ts[c:c + chunk], obj, img, kk, threshold_px),
+                                          n_row) for c in range(0, len(rs), chunk)])
+              if len(rs) else np.zeros(0, np.int64))
+    return CountedHypotheses(rs, ts, counts, obj, img, (tj[:, :n_top], tm[:, :n_top]))
+
+
 def plan_pnp(plan: NDArray[np.floating], pixels: F64, points: F64, kk: F64, threshold_px: float, seed: int,
              cv2: Any, hypotheses: int = 5000, keep: int = 300, per_row: int = 2, score_top: int = 8,
              sigma_frac: float = 0.5, polish_rounds: int = 2, min_inliers: int = 6,
@@ -398,20 +427,12 @@ def plan_pnp(plan: NDArray[np.floating], pixels: F64, points: F64, kk: F64, thre
     ``chunk``: poses counted at a time (64 keeps the counting step's arrays in cache: the same counts, and on 8
     benchmark views the pose stage took 0.9x its time with 512)."""
     plan = np.asarray(plan, np.float64)
-    rng = np.random.default_rng([int(seed) % (2 ** 32), 7])
-    tj, tm = heaviest(plan, max(int(per_row), int(score_top)))          # one stable sort for both uses
-    n_row, n_top = (max(1, min(int(x), tj.shape[1])) for x in (per_row, score_top))
-    cand = _rows(tj[:, :n_row], tm[:, :n_row])
-    heavy = (tj[:, :n_top], tm[:, :n_top])
-    ci, cj = cand[:, 0].astype(np.int64), cand[:, 1].astype(np.int64)
-    obj, img = points[cj], pixels[ci]
-    rs, ts = p3p_poses(obj, img, kk, draw_triples(ci, cand[:, 2], hypotheses, rng))
+    rh = counted_hypotheses(plan, pixels, points, kk, threshold_px, seed, hypotheses, per_row, score_top, chunk)
+    rs, ts, counts, obj, img, heavy = rh.rs, rh.ts, rh.counts, rh.obj, rh.img, rh.heavy
     n_hyp = len(rs)
     none = PlanPose(None, np.zeros((0, 3)), 0.0, n_hyp)
     if n_hyp == 0:
         return none
-    counts = np.concatenate([_patch_hits(inlier_mask(rs[c:c + chunk], ts[c:c + chunk], obj, img, kk, threshold_px),
-                                         n_row) for c in range(0, n_hyp, chunk)])
     order = np.argsort(-counts, kind="stable")[: int(keep)]
     order = order[counts[order] >= min_inliers]
     if len(order) == 0:
