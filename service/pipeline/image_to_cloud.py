@@ -694,8 +694,7 @@ class ImageToCloudPipeline:
             poses = np.concatenate([t_c[None]] + hyps)                     # the PnP's pick first
             img01, pts_c, col = image.astype(np.float32) / 255.0, cloud - c, np.asarray(colors, np.float64)
             rounds = int(cfg["photometric_search_rounds"])
-            support = (np.concatenate([[best[0]]] + hyp_support) if len(hyp_support) == len(hyps) and cv2 is not None
-                       else None)                                         # aligned with poses (method "plan")
+            support = np.concatenate([[best[0]]] + hyp_support) if cv2 is not None else None   # aligned with poses
             ch = choose_and_refine(poses, img01, k.matrix(), pts_c, col, cv2p, seed=seed, refine_fully=rounds <= 0,
                                    support=support,
                                    **{key: cfg[key] for key in CHOICE_DEFAULTS},

@@ -368,12 +368,21 @@ def distinct_poses(poses: F64, n: int, metres: float = DISTINCT_M, degrees: floa
     """Indices of the first n poses (H, 4, 4), in the given order, that differ from every earlier chosen one by
     more than ``metres`` in translation or ``degrees`` in rotation (do not ``agree`` with it)."""
     out: list[int] = []
-    for i, t in enumerate(poses):
-        if not any(agrees(t, poses[j], degrees, metres) for j in out):
-            out.append(i)
-        if len(out) >= n:
-            break
+    add_distinct(out, poses, range(len(poses)), n, metres, degrees)
     return out
+
+
+def add_distinct(chosen: list[int], poses: F64, order: Any, n: int, metres: float = DISTINCT_M,
+                 degrees: float = DISTINCT_DEG) -> None:
+    """Append to ``chosen`` (indices into poses) up to n more from ``order``, each one that agrees with no pose
+    chosen so far (see ``distinct_poses``)."""
+    added = 0
+    for i in order:
+        if added >= n:
+            break
+        if not any(agrees(poses[i], poses[j], degrees, metres) for j in chosen):
+            chosen.append(int(i))
+            added += 1
 
 
 def best_distinct(poses: F64, image01: NDArray[np.float32], k: F64, points: F64, colors: F64, cv2: Any,
@@ -439,42 +448,50 @@ def choose_and_refine(poses: F64, image01: NDArray[np.float32], k: F64, points: 
                       poses[0], poses[0], 0, 0, -1)
     cand = best_distinct(poses, image01, k, points, colors, cv2, np.random.default_rng([seed, 11]),
                          photometric_candidates, photometric_score_points, photometric_score_width)
-    if photometric_with_pick and not any(agrees(poses[0], poses[j], DISTINCT_DEG, DISTINCT_M) for j in cand):
-        cand.append(0)
-    if support is not None and int(photometric_plan_candidates) > 0:
-        added = 0
-        for i in np.argsort(-np.asarray(support, np.float64), kind="stable"):
-            if added >= int(photometric_plan_candidates):
-                break
-            if not any(agrees(poses[i], poses[j], DISTINCT_DEG, DISTINCT_M) for j in cand):
-                cand.append(int(i))
-                added += 1
+    if photometric_with_pick:
+        add_distinct(cand, poses, [0], 1)
+    if support is not None:
+        add_distinct(cand, poses, np.argsort(-np.asarray(support, np.float64), kind="stable"),
+                     int(photometric_plan_candidates))
     prior = np.zeros(len(poses))
     if support is not None and float(photometric_plan_weight) != 0.0:
         sup = np.asarray(support, np.float64)
         prior = float(photometric_plan_weight) * sup / max(float(sup.max()), 1e-12)
     quick_kw = quick_settings(refine, photometric_quick_points, photometric_quick_widths)
-    best: tuple[float, int, F64] = (-np.inf, 0, poses[cand[0]])
+    best: tuple[float, int, F64] = (-np.inf, 0, poses[cand[0]])     # (explained + plan bonus, rank, quick pose)
     quick: PhotometricResult | None = None
     for rank, i in enumerate(cand):
         q = refine_photometric(poses[i], image01, k, points, colors, cv2, seed=seed, **quick_kw)
         if keep_refined(q) and q.explained + prior[i] > best[0]:
             best, quick = (q.explained + prior[i], rank, q.transformation), q
-    explained, rank, start = best
-    if quick is not None and not refine_fully:
-        return Choice(quick, poses[cand[rank]], start, len(poses), len(cand), rank)
-    if not np.isfinite(explained):
-        full = refine_photometric(start, image01, k, points, colors, cv2, seed=seed, **refine)
-        return Choice(full, poses[cand[rank]], start, len(poses), len(cand), rank)
+    _, rank, start = best
+    hyp = poses[cand[rank]]
+    if quick is None:                               # nothing kept: a full refinement of the first candidate
+        return Choice(refine_photometric(start, image01, k, points, colors, cv2, seed=seed, **refine), hyp, start,
+                      len(poses), len(cand), rank)
+    if not refine_fully:
+        return Choice(quick, hyp, start, len(poses), len(cand), rank)
     refine = finer_than(refine, photometric_quick_widths)   # quick-refined: the full refinement skips its levels
     full = refine_photometric(start, image01, k, points, colors, cv2, seed=seed, **refine)
     # measured against the chosen hypothesis, as polish does: keep_refined then asks "better than the hypothesis?"
     # (against the quick start, a refinement of an already converged pose can end a hair above its cost)
-    hyp = poses[cand[rank]]
-    m = refine_photometric(hyp, image01, k, points, colors, cv2, seed=seed, **{**refine, "photometric_iterations": 0})
-    moved, turned = camera_motion(hyp, full.transformation)
-    full = replace(full, cost_before=m.cost_before, visible_before=m.visible_before, moved_m=moved, turned_deg=turned)
-    return Choice(full, hyp, start, len(poses), len(cand), rank)
+    at_hyp = measure(hyp, image01, k, points, colors, cv2, seed, refine)
+    return Choice(measured_against(full, hyp, at_hyp), hyp, start, len(poses), len(cand), rank)
+
+
+def measure(t: F64, image01: NDArray[np.float32], k: F64, points: F64, colors: F64, cv2: Any, seed: int,
+            refine: dict[str, Any]) -> PhotometricResult:
+    """Pose t itself (no iteration) at the finest of ``refine``'s levels: its cost, visible points, explained."""
+    return refine_photometric(t, image01, k, points, colors, cv2, seed=seed,
+                              **{**refine, "photometric_iterations": 0})
+
+
+def measured_against(r: PhotometricResult, reference: F64, at_reference: PhotometricResult) -> PhotometricResult:
+    """r with the cost and visible points before taken from ``at_reference`` (reference measured where r was) and
+    its motion from ``reference``: ``keep_refined`` then asks whether r is better than the reference."""
+    moved, turned = camera_motion(reference, r.transformation)
+    return replace(r, cost_before=at_reference.cost_before, visible_before=at_reference.visible_before,
+                   moved_m=moved, turned_deg=turned)
 
 
 def keep_refined(r: PhotometricResult, min_visible_share: float = 0.5) -> bool:
@@ -552,19 +569,10 @@ def polish(r: PhotometricResult, start: F64, image01: NDArray[np.float32], k: F6
             cur, improved = s, True
     fine = finer_than(refine, photometric_quick_widths)
     full = refine_photometric(cur.transformation, image01, k, points, colors, cv2, seed=seed, **fine)
-
-    def measured(t: F64) -> PhotometricResult:          # t itself at the finest level (no iteration)
-        return refine_photometric(t, image01, k, points, colors, cv2, seed=seed,
-                                  **{**fine, "photometric_iterations": 0})
-
-    alt = r if kept and r.measured_at == full.measured_at else measured(start)
+    alt = r if kept and r.measured_at == full.measured_at else measure(start, image01, k, points, colors, cv2, seed,
+                                                                         fine)
     answer = full if full.explained > alt.explained else alt
     ref = start if reference is None else np.asarray(reference, np.float64)
-    if ref is start:
-        before = (alt.cost_before, alt.visible_before)  # r's and measured(start)'s are start's
-    else:
-        m = measured(ref)
-        before = (m.cost_before, m.visible_before)
-    moved, turned = camera_motion(ref, answer.transformation)
-    return replace(answer, cost_before=before[0], visible_before=before[1], moved_m=moved, turned_deg=turned,
-                   search_improved=improved and answer is full)
+    # r's and measure(start)'s cost before are start's
+    at_ref = alt if ref is start else measure(ref, image01, k, points, colors, cv2, seed, fine)
+    return replace(measured_against(answer, ref, at_ref), search_improved=improved and answer is full)
