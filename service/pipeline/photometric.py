@@ -450,7 +450,7 @@ def choose_and_refine(poses: F64, image01: NDArray[np.float32], k: F64, points: 
                          photometric_candidates, photometric_score_points, photometric_score_width)
     if photometric_with_pick:
         add_distinct(cand, poses, [0], 1)
-    if support is not None:
+    if support is not None and int(photometric_plan_candidates) > 0:
         add_distinct(cand, poses, np.argsort(-np.asarray(support, np.float64), kind="stable"),
                      int(photometric_plan_candidates))
     prior = np.zeros(len(poses))
